@@ -1,0 +1,38 @@
+"""The ``eventvla`` command line: a thin Typer surface over the library.
+
+Each command group lives in a module of this package with a ``register(app)`` function; a command
+composes its config with :func:`eventvla.cli.common.execute` and calls one library function.
+Heavy libraries (torch, lerobot, mujoco) are imported inside the commands, so ``--help`` is fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+
+import typer
+
+app = typer.Typer(
+    name="eventvla",
+    help="Event-triggered asynchronous inference for VLA policies: import teleop logs, fine-tune pi0.5, "
+    "build event pairs, train and calibrate the event estimator, export the deployment bundle, replay "
+    "in MuJoCo. Every command takes Hydra overrides (key=value) as trailing arguments and --print-config.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+
+@app.callback()
+def _root() -> None:
+    """eventvla: event-triggered asynchronous inference for VLA policies."""
+
+
+for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+    if _module != "common":
+        importlib.import_module(f"{__name__}.{_module}").register(app)
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,111 @@
+"""Configuration: Hydra's compose API over structured dataclass schemas.
+
+Every command has one primary YAML, ``conf/<command>.yaml``, holding presets and differences only;
+the dataclass schema holds the fields and their defaults. ``load_config`` composes the YAML with
+the command line's overrides, merges it into the schema (an unknown or mistyped key fails, naming
+the key) and returns a frozen dataclass instance; the library never sees a DictConfig.
+
+Usage:
+    cfg = load_config("record", RecordConfig, ["task=moving_target", "episodes=4"])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+CONF_DIR = Path(os.environ.get("EVENTVLA_CONF_DIR", Path(__file__).resolve().parents[1] / "conf"))
+
+
+#: Name under which the command's dataclass is stored in Hydra's ConfigStore; every primary YAML
+#: starts with ``defaults: [_schema, _self_]`` so that the schema's defaults, types and key set apply
+#: to the YAML and to the overrides alike.
+SCHEMA_DEFAULT = "_schema"
+
+
+class ConfigError(ValueError):
+    """A configuration that does not compose or does not match its schema."""
+
+
+def load_config(command: str, schema: type[T], overrides: list[str] | tuple[str, ...] = ()) -> T:
+    """Composes ``conf/<command>.yaml`` with ``overrides`` and validates it against ``schema``.
+
+    Args:
+        command: Name of the primary config file in ``conf/`` (without ``.yaml``).
+        schema: A dataclass type (frozen) describing every field of the config.
+        overrides: Hydra override strings, e.g. ``["seed=3", "policy=tiny"]``.
+
+    Returns:
+        An instance of ``schema``.
+
+    Raises:
+        ConfigError: The file is missing, an override is malformed, or a key is unknown or mistyped.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.config_store import ConfigStore
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    path = CONF_DIR / f"{command}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"no config '{command}': expected the file {path}")
+    if SCHEMA_DEFAULT not in path.read_text():
+        raise ConfigError(f"{path}: its defaults list must start with '{SCHEMA_DEFAULT}' (the dataclass schema)")
+    node = OmegaConf.structured(schema)
+    _writable(node)  # frozen dataclasses give read-only nodes, which Hydra cannot merge into
+    ConfigStore.instance().store(name=SCHEMA_DEFAULT, node=node)
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+            composed = compose(config_name=command, overrides=list(overrides))
+        return OmegaConf.to_object(composed)
+    except (HydraException, OmegaConfBaseException) as err:
+        raise ConfigError(f"config '{command}': {_describe(err)}") from err
+
+
+def _writable(node: Any) -> None:
+    from omegaconf import DictConfig, ListConfig
+
+    node._set_flag("readonly", None)
+    if isinstance(node, DictConfig | ListConfig):
+        keys = node.keys() if isinstance(node, DictConfig) else range(len(node))
+        for key in keys:
+            _writable(node._get_node(key))
+
+
+def _describe(err: Exception) -> str:
+    """The error's sentences plus the key it concerns (Hydra and OmegaConf nest them in causes)."""
+    parts, key = [], None
+    while err is not None:
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        for line in lines:
+            if line.startswith("full_key:"):
+                key = key or line.removeprefix("full_key:").strip()
+            elif not line.startswith(("object_type=", "reference_type=", "To append")) and line not in parts:
+                parts.append(line)
+        err = err.__cause__
+    return " ".join(parts) + (f" (key: {key})" if key else "")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A dataclass config as plain JSON-able data (paths and enums as strings)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+def to_yaml(cfg: Any) -> str:
+    """A dataclass config as YAML, the form written next to every artifact."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_yaml(OmegaConf.create(to_dict(cfg)))
+
+
+def save_resolved(cfg: Any, out_dir: Path | str, name: str = "config.yaml") -> Path:
+    """Writes the resolved config into ``out_dir`` atomically and returns its path."""
+    from eventvla.io import atomic_write_text
+
+    return atomic_write_text(Path(out_dir) / name, to_yaml(cfg))

@@ -1,0 +1,108 @@
+"""The config helper: composition, schema validation, and every conf/ entry point."""
+
+from dataclasses import dataclass, field
+
+import pytest
+from typer.testing import CliRunner
+
+import eventvla.config as config
+from eventvla.cli import app
+from eventvla.cli.common import SCHEMAS, resolve_schema
+
+
+@dataclass(frozen=True)
+class Inner:
+    rate_hz: float = 15.0
+
+
+@dataclass(frozen=True)
+class Schema:
+    output_dir: str = "out"
+    seed: int = 0
+    inner: Inner = field(default_factory=Inner)
+
+
+@pytest.fixture
+def conf_dir(tmp_path, monkeypatch):
+    head = "defaults:\n  - _schema\n  - _self_\n"
+    (tmp_path / "demo.yaml").write_text(head + "seed: 3\ninner:\n  rate_hz: 30\n")
+    (tmp_path / "typo.yaml").write_text(head + "sed: 3\n")
+    (tmp_path / "noschema.yaml").write_text("seed: 3\n")
+    monkeypatch.setattr(config, "CONF_DIR", tmp_path)
+    return tmp_path
+
+
+def test_compose_merges_yaml_and_overrides_into_frozen_dataclass(conf_dir):
+    cfg = config.load_config("demo", Schema, ["seed=7"])
+    assert isinstance(cfg, Schema) and isinstance(cfg.inner, Inner)
+    assert (cfg.seed, cfg.inner.rate_hz, cfg.output_dir) == (7, 30.0, "out")
+    with pytest.raises(Exception):
+        cfg.seed = 1  # frozen
+
+
+def test_unknown_override_key_names_the_key(conf_dir):
+    with pytest.raises(config.ConfigError, match="no_such_key"):
+        config.load_config("demo", Schema, ["no_such_key=1"])
+
+
+def test_unknown_yaml_key_names_the_key(conf_dir):
+    with pytest.raises(config.ConfigError, match="sed"):
+        config.load_config("typo", Schema)
+
+
+def test_mistyped_value_names_the_key(conf_dir):
+    with pytest.raises(config.ConfigError, match="seed"):
+        config.load_config("demo", Schema, ["seed=abc"])
+
+
+def test_override_of_a_key_only_the_schema_defines(conf_dir):
+    assert config.load_config("demo", Schema, ["output_dir=elsewhere"]).output_dir == "elsewhere"
+
+
+def test_yaml_without_schema_default_is_refused(conf_dir):
+    with pytest.raises(config.ConfigError, match="_schema"):
+        config.load_config("noschema", Schema)
+
+
+def test_missing_config_names_the_file(conf_dir):
+    with pytest.raises(config.ConfigError, match="nope.yaml"):
+        config.load_config("nope", Schema)
+
+
+def test_resolved_config_round_trips_through_yaml(conf_dir, tmp_path):
+    cfg = config.load_config("demo", Schema, ["inner.rate_hz=12.5"])
+    path = config.save_resolved(cfg, tmp_path / "run")
+    (conf_dir / "again.yaml").write_text("defaults:\n  - _schema\n  - _self_\n" + path.read_text())
+    assert config.load_config("again", Schema) == cfg
+
+
+@pytest.mark.parametrize("command", sorted(SCHEMAS))
+def test_every_entry_point_composes(command):
+    schema = resolve_schema(SCHEMAS[command][1])
+    cfg = config.load_config(command, schema)
+    assert isinstance(cfg, schema)
+
+
+def test_every_entry_point_has_a_yaml():
+    assert SCHEMAS, "no command registered a config schema"
+    for command in SCHEMAS:
+        assert (config.CONF_DIR / f"{command}.yaml").is_file(), command
+
+
+def test_help_lists_commands_and_each_has_help():
+    runner = CliRunner()
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    names = [c.name for c in app.registered_commands] + [g.name for g in app.registered_groups]
+    for name in names:
+        assert name in result.output
+    assert "env" in names
+
+
+def test_unknown_override_exits_nonzero_naming_the_key():
+    if not SCHEMAS:
+        pytest.skip("no configurable command registered")
+    argv, _ = SCHEMAS[sorted(SCHEMAS)[0]]
+    result = CliRunner().invoke(app, [*argv, "definitely_not_a_key=1"])
+    assert result.exit_code == 2
+    assert "definitely_not_a_key" in result.output
