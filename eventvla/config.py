@@ -15,9 +15,7 @@ import dataclasses
 import json
 import os
 from pathlib import Path
-from typing import Any, TypeVar
-
-T = TypeVar("T")
+from typing import Any
 
 CONF_DIR = Path(os.environ.get("EVENTVLA_CONF_DIR", Path(__file__).resolve().parents[1] / "conf"))
 
@@ -32,7 +30,7 @@ class ConfigError(ValueError):
     """A configuration that does not compose or does not match its schema."""
 
 
-def load_config(command: str, schema: type[T], overrides: list[str] | tuple[str, ...] = ()) -> T:
+def load_config[T](command: str, schema: type[T], overrides: list[str] | tuple[str, ...] = ()) -> T:
     """Composes ``conf/<command>.yaml`` with ``overrides`` and validates it against ``schema``.
 
     Args:

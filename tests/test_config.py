@@ -1,5 +1,6 @@
 """The config helper: composition, schema validation, and every conf/ entry point."""
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import pytest
@@ -36,8 +37,8 @@ def test_compose_merges_yaml_and_overrides_into_frozen_dataclass(conf_dir):
     cfg = config.load_config("demo", Schema, ["seed=7"])
     assert isinstance(cfg, Schema) and isinstance(cfg.inner, Inner)
     assert (cfg.seed, cfg.inner.rate_hz, cfg.output_dir) == (7, 30.0, "out")
-    with pytest.raises(Exception):
-        cfg.seed = 1  # frozen
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 1
 
 
 def test_unknown_override_key_names_the_key(conf_dir):

@@ -22,6 +22,9 @@ if [[ -f "$THIN/.eventvla-stamp" && "$(cat "$THIN/.eventvla-stamp")" == "$clone_
   exit 0
 fi
 
+# pip warns about every local index folder this machine lacks; keep errors, drop that noise.
+quiet() { "$@" 2>&1 | { grep -vE "is ignored: it is neither|BuildBackendWarning|^\s*$" || true; } >&2; }
+
 is_py312() { [[ -n "$1" ]] && "$1" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null; }
 
 find_python() {
@@ -51,9 +54,9 @@ if [[ ! -f "$SHARED/.complete" ]]; then
   rm -rf "$SHARED.partial"
   mkdir -p "$ENV_ROOT"
   "$PY" -m venv "$SHARED.partial"
-  "$SHARED.partial/bin/python" -m pip install -q --upgrade "pip>=24" >&2
+  quiet "$SHARED.partial/bin/python" -m pip install -q --upgrade "pip>=24"
   # The lock is a complete set: --no-deps keeps pip from resolving anything beyond it.
-  "$SHARED.partial/bin/python" -m pip install -q --no-deps -r "$LOCK" >&2
+  quiet "$SHARED.partial/bin/python" -m pip install -q --no-deps -r "$LOCK"
   "$SHARED.partial/bin/python" -m pip check >&2 || { echo "bootstrap: 'pip check' failed on $LOCK" >&2; exit 1; }
   # venvs are not relocatable: rebuild the scripts' paths by recreating under the final name.
   mv "$SHARED.partial" "$SHARED"
@@ -68,8 +71,7 @@ site_thin=$("$THIN/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()
 site_shared=$("$SHARED/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 echo "import site; site.addsitedir('$site_shared')" > "$site_thin/_eventvla_shared_env.pth"
 # Editable install of this clone only; build deps (setuptools) come from the shared env.
-"$THIN/bin/python" -m pip install -q --no-deps --no-build-isolation -e "$ROOT" 2>&1 \
-  | grep -vE 'is ignored: it is neither|BuildBackendWarning|^\s*$' >&2 || true
+PYTHONWARNINGS=ignore quiet "$THIN/bin/python" -m pip install -q --no-deps --no-build-isolation -e "$ROOT"
 # The shared env's tools (lerobot-train, accelerate, torchrun, ruff, pytest) run with the thin
 # interpreter so that they see this clone's eventvla.
 for tool in "$SHARED"/bin/*; do

@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Callable
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any
 
 import typer
 
 from eventvla.config import ConfigError, load_config, to_yaml
-
-T = TypeVar("T")
 
 #: Registry of config name (``conf/<name>.yaml``) -> (argv of the command, ``"module:Class"`` schema),
 #: filled by each command module's register(); the config test composes every entry here.
@@ -55,7 +53,7 @@ def resolve_schema(schema_path: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
-def execute(command: str, schema: type[T], run: Callable[[T], Any], overrides: list[str] | None,
+def execute[T](command: str, schema: type[T], run: Callable[[T], Any], overrides: list[str] | None,
             print_config: bool, extra: list[str] = ()) -> Any:
     """Composes ``conf/<command>.yaml`` into ``schema``, then prints it or calls ``run(cfg)``.
 
