@@ -1,0 +1,155 @@
+"""Clocks: the same scheduler runs against simulated time or the wall clock.
+
+* ``SimClock``: deterministic. An inference submitted at tick t runs at once (in the caller's
+  thread) and its chunk becomes available at tick t + d exactly, whatever the computation took;
+  the world keeps stepping in between. Reproducible benchmarks and the closed-loop replay use it.
+* ``ThreadClock``: real time. Inference runs on one worker thread while the control loop goes on;
+  a chunk is available when the worker is done. With ``pace=True`` ``next_tick`` sleeps to hold
+  ``control_hz`` (a robot loop); with ``pace=False`` the caller's own loop sets the rate (the
+  integrator's 30 Hz callback). Overruns (a tick that started more than one period late) are counted.
+
+Both hand out integer ticks; the runtime measures delays in ticks, so the accounting is the same.
+
+Usage:
+    clock = SimClock(control_hz=30)
+    tick = clock.next_tick(); job = clock.submit(fn, delay_steps=5); clock.ready(job); job.result()
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+
+@dataclass
+class Job:
+    """One submitted inference. ``result()`` returns its value (or raises its exception)."""
+
+    start_tick: int
+    ready_tick: int | None = None  # sim time only
+    future: Future | None = None  # wall clock only
+    value: Any = None
+    wall_s: float = 0.0
+    _error: BaseException | None = field(default=None, repr=False)
+
+    def result(self) -> Any:
+        if self.future is not None:
+            self.value, self.wall_s = self.future.result()
+            return self.value
+        if self._error is not None:
+            raise self._error
+        return self.value
+
+
+class Clock(Protocol):
+    control_hz: float
+    tick: int
+
+    def next_tick(self) -> int:
+        """Advances to the next control tick (sleeping if the clock paces) and returns its index."""
+
+    def now_s(self) -> float:
+        """Seconds since the first tick."""
+
+    def submit(self, fn: Callable[[], Any], delay_steps: int) -> Job:
+        """Starts ``fn`` (a policy inference) at the current tick."""
+
+    def ready(self, job: Job) -> bool:
+        """Whether ``job``'s result is available at the current tick."""
+
+    def close(self) -> None:
+        """Stops worker threads."""
+
+
+class SimClock:
+    """Simulated time: inference takes exactly ``delay_steps`` ticks.
+
+    Args:
+        control_hz: Control rate (only used for ``now_s``).
+    """
+
+    def __init__(self, control_hz: float = 30.0):
+        self.control_hz = control_hz
+        self.tick = -1
+
+    def next_tick(self) -> int:
+        self.tick += 1
+        return self.tick
+
+    def now_s(self) -> float:
+        return max(self.tick, 0) / self.control_hz
+
+    def submit(self, fn: Callable[[], Any], delay_steps: int) -> Job:
+        job = Job(start_tick=self.tick, ready_tick=self.tick + delay_steps)
+        start = time.perf_counter()
+        try:
+            job.value = fn()
+        except Exception as err:  # surfaced at result(), when the chunk would have arrived
+            job._error = err
+        job.wall_s = time.perf_counter() - start
+        return job
+
+    def ready(self, job: Job) -> bool:
+        return self.tick >= job.ready_tick
+
+    def close(self) -> None:
+        pass
+
+
+class ThreadClock:
+    """Wall-clock time with one inference worker thread.
+
+    Args:
+        control_hz: Control rate.
+        pace: Sleep in ``next_tick`` to hold the rate (False when the caller's loop paces).
+    """
+
+    def __init__(self, control_hz: float = 30.0, pace: bool = True):
+        self.control_hz, self.pace = control_hz, pace
+        self.tick = -1
+        self.overruns = 0
+        self._t0: float | None = None
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="eventvla-inference")
+
+    def next_tick(self) -> int:
+        now = time.perf_counter()
+        if self._t0 is None:
+            self._t0 = now
+        self.tick += 1
+        if self.pace:
+            due = self._t0 + self.tick / self.control_hz
+            if now > due + 1.0 / self.control_hz:
+                self.overruns += 1
+                self._t0 = now - self.tick / self.control_hz  # re-anchor rather than burst-catch-up
+            elif now < due:
+                time.sleep(due - now)
+        return self.tick
+
+    def now_s(self) -> float:
+        return 0.0 if self._t0 is None else time.perf_counter() - self._t0
+
+    def submit(self, fn: Callable[[], Any], delay_steps: int) -> Job:
+        def timed() -> tuple[Any, float]:
+            start = time.perf_counter()
+            value = fn()
+            return value, time.perf_counter() - start
+
+        return Job(start_tick=self.tick, future=self._worker.submit(timed))
+
+    def ready(self, job: Job) -> bool:
+        return job.future.done()
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=True, cancel_futures=True)
+
+
+def make_clock(kind: str, control_hz: float = 30.0, pace: bool = True) -> SimClock | ThreadClock:
+    """``sim`` or ``wall``."""
+    if kind == "sim":
+        return SimClock(control_hz)
+    if kind == "wall":
+        return ThreadClock(control_hz, pace=pace)
+    raise ValueError(f"unknown clock {kind!r}; expected 'sim' or 'wall'")

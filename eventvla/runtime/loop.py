@@ -1,0 +1,236 @@
+"""The control loop: a step-wise runtime that turns observations into actions at the control rate.
+
+Each ``Runtime.step(observation)`` is one control tick, in this order:
+
+1. a pending inference whose chunk is available joins the buffer (the scheduler's merge rule);
+   its vision features become the estimator's anchor;
+2. if no inference is running and the scheduler uses the estimator, every ``estimator_every``
+   ticks counted from the arrival, the estimator scores this observation against the anchor
+   (so estimation and inference never overlap);
+3. the scheduler may start an inference from this observation (cause ``initial``/``gap``/``event``);
+4. the next buffered action is executed, or the robot holds its last target when the buffer is empty.
+
+The caller supplies the policy (``policy_fn(request) -> ChunkResult``), the estimator (an object with
+``encode(obs)`` and ``score(anchor, obs)``, e.g. ``eventvla.runtime.api.BundleEstimator``) and, for
+whole episodes, an environment with ``reset() -> obs``, ``step(action) -> obs`` and ``done``.
+
+Usage:
+    rt = Runtime(build_scheduler(cfg, threshold), policy_fn, estimator, SimClock())
+    result = run_episode(world, rt, max_steps=600)     # result.summary, result.records
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from eventvla.runtime.accounting import Accounting, ChunkRecord, TickRecord
+from eventvla.runtime.blending import ActionBuffer, merge_chunk
+from eventvla.runtime.clock import Clock, Job, SimClock
+from eventvla.runtime.schedulers import ChunkScheduler
+
+
+@dataclass
+class InferenceRequest:
+    """What the runtime asks the policy for.
+
+    Attributes:
+        observation: The observation of the tick the inference starts at.
+        tick: That tick.
+        chunk_id: Index of this inference in the episode (seed the flow noise with it).
+        inference_delay: RTC's d (None unless the scheduler is guided).
+        prev_chunk_left_over: RTC's leftover, model space (n, max_action_dim) (None unless guided).
+        execution_horizon: RTC's s (None unless guided).
+    """
+
+    observation: Any
+    tick: int
+    chunk_id: int
+    inference_delay: int | None = None
+    prev_chunk_left_over: np.ndarray | None = None
+    execution_horizon: int | None = None
+
+
+@dataclass
+class ChunkResult:
+    """What the policy returns.
+
+    Attributes:
+        actions: (H, action_dim) robot units, absolute targets.
+        actions_model: (H, max_action_dim) model space (needed by RTC's next leftover), or None.
+        features: The vision features of the request's observation, captured in the same forward
+            (the estimator's anchor), or None: then the estimator encodes the observation itself.
+    """
+
+    actions: np.ndarray
+    actions_model: np.ndarray | None = None
+    features: Any = None
+
+
+class Estimator(Protocol):
+    def encode(self, observation: Any) -> Any:
+        """Anchor features of an observation (used when the policy returns none)."""
+
+    def score(self, anchor: Any, observation: Any) -> float:
+        """Event score of ``observation`` against the anchor features."""
+
+
+PolicyFn = Callable[[InferenceRequest], ChunkResult]
+
+
+class Runtime:
+    """Step-wise runtime (one call per control tick). See the module docstring for the tick order.
+
+    Args:
+        scheduler: A ChunkScheduler (``build_scheduler``).
+        policy_fn: ``policy_fn(InferenceRequest) -> ChunkResult``.
+        estimator: Needed when ``scheduler.uses_estimator``.
+        clock: ``SimClock()`` (default) or ``ThreadClock``.
+        hold_fn: Action to send while the buffer is empty and nothing was executed yet; default:
+            the observation's ``state`` (a position-controlled robot holds where it is).
+    """
+
+    def __init__(self, scheduler: ChunkScheduler, policy_fn: PolicyFn, estimator: Estimator | None = None,
+                 clock: Clock | None = None, hold_fn: Callable[[Any], np.ndarray] | None = None):
+        if scheduler.uses_estimator and estimator is None:
+            raise ValueError(f"scheduler {scheduler.name!r} needs an estimator")
+        self.scheduler, self.policy_fn, self.estimator = scheduler, policy_fn, estimator
+        self.clock = clock if clock is not None else SimClock()
+        self.hold_fn = hold_fn or _state_of
+        self.reset()
+
+    def reset(self) -> None:
+        """Starts a new episode (clears the buffer, the anchor and the accounting)."""
+        self.scheduler.reset()
+        self.buffer = ActionBuffer()
+        self.accounting = Accounting()
+        self._job: tuple[Job, ChunkRecord, Any] | None = None
+        self._anchor: Any = None
+        self._arrival_tick: int | None = None
+        self._chunk_id: int | None = None  # the chunk the buffer's actions belong to
+        self._last_action: np.ndarray | None = None
+
+    @property
+    def inference_running(self) -> bool:
+        return self._job is not None
+
+    def step(self, observation: Any) -> np.ndarray:
+        """One control tick: the action to send now (float32 (action_dim,))."""
+        tick = self.clock.next_tick()
+        row = TickRecord(tick=tick, chunk_id=None, held=False)
+        sched = self.scheduler
+
+        if self._job is not None and self.clock.ready(self._job[0]):
+            row.arrived = self._arrive(tick)
+
+        if (sched.uses_estimator and self._job is None and self._arrival_tick is not None
+                and (tick - self._arrival_tick) % sched.estimator_every == 0):
+            row.score = float(self.estimator.score(self._anchor, observation))
+            sched.observe_score(row.score)
+
+        if self._job is None:
+            since = None if self._arrival_tick is None else tick - self._arrival_tick
+            cause = sched.start_cause(steps_since_arrival=since, buffer_len=len(self.buffer),
+                                      have_chunk=self._arrival_tick is not None)
+            if cause is not None:
+                self._start(cause, tick, since, observation)
+                row.started = cause
+
+        action = self.buffer.pop()
+        if action is None:
+            row.held = True
+            out = self._last_action if self._last_action is not None else self.hold_fn(observation)
+        else:
+            row.chunk_id = self._chunk_id
+            out = self._last_action = action
+        self.accounting.execute(row, action, self._chunk_id if action is not None else None)
+        return np.asarray(out, dtype=np.float32)
+
+    def _start(self, cause: str, tick: int, since: int | None, observation: Any) -> None:
+        sched = self.scheduler
+        rec = self.accounting.start(cause, tick, since, sched.delay_steps)
+        request = InferenceRequest(observation=observation, tick=tick, chunk_id=rec.chunk_id)
+        if sched.guided:
+            request.inference_delay = sched.delay_steps
+            request.prev_chunk_left_over = self.buffer.leftover_model() if len(self.buffer) else None
+            request.execution_horizon = sched.execution_horizon
+        sched.reset()  # a new anchor: the consecutive count starts again
+        job = self.clock.submit(lambda: self.policy_fn(request), sched.delay_steps)
+        self._job = (job, rec, observation)
+
+    def _arrive(self, tick: int) -> int:
+        job, rec, observation = self._job
+        self._job = None
+        result: ChunkResult = job.result()
+        actions = np.asarray(result.actions, dtype=np.float32)
+        if actions.ndim != 2 or len(actions) != self.scheduler.horizon:
+            raise ValueError(f"policy returned a chunk of shape {actions.shape}; expected "
+                             f"({self.scheduler.horizon}, action_dim)")
+        elapsed = tick - rec.start_tick
+        model = None if result.actions_model is None else np.asarray(result.actions_model, np.float32)
+        overlap = merge_chunk(self.buffer, actions, self.scheduler.merge_rule, beta=self.scheduler.beta,
+                              elapsed_steps=elapsed, model=model)
+        dropped = elapsed if self.scheduler.merge_rule == "drop_elapsed" else 0
+        self.accounting.arrive(rec, tick, overlap, dropped, job.wall_s)
+        if self.scheduler.uses_estimator:
+            # the anchor is the inference's own observation: cached from the policy's forward
+            self._anchor = result.features if result.features is not None else self.estimator.encode(observation)
+        self._arrival_tick, self._chunk_id = tick, rec.chunk_id
+        return rec.chunk_id
+
+    def close(self) -> None:
+        self.clock.close()
+
+
+def _state_of(observation: Any) -> np.ndarray:
+    state = getattr(observation, "state", None)
+    if state is None and isinstance(observation, dict):
+        state = observation.get("state", observation.get("observation.state"))
+    if state is None:
+        raise ValueError("the robot must hold but the observation has no 'state'; pass hold_fn to Runtime")
+    return np.asarray(state, dtype=np.float32)
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of ``run_episode``: the accounting rows and summary, the executed actions."""
+
+    summary: dict
+    records: dict
+    actions: np.ndarray
+    steps: int
+    info: dict = field(default_factory=dict)
+
+
+def run_episode(env: Any, runtime: Runtime, max_steps: int,
+                on_step: Callable[[int, Any, np.ndarray], None] | None = None) -> EpisodeResult:
+    """Drives ``env`` with ``runtime`` for at most ``max_steps`` control ticks.
+
+    Args:
+        env: ``reset() -> obs``, ``step(action) -> obs``, and optionally a ``done`` attribute
+            (e.g. ``eventvla.sim.world.World``); the world steps on every tick, also while the
+            robot holds during inference.
+        runtime: The runtime (reset here).
+        max_steps: Tick limit.
+        on_step: Called as ``on_step(tick, obs, action)`` after each tick (logging, rendering).
+
+    Returns:
+        EpisodeResult with ``summary`` (``Accounting.summary()``) and ``records`` (``to_dict()``).
+    """
+    runtime.reset()
+    obs = env.reset()
+    actions = []
+    for tick in range(max_steps):
+        action = runtime.step(obs)
+        actions.append(action)
+        obs = env.step(action)
+        if on_step is not None:
+            on_step(tick, obs, action)
+        if getattr(env, "done", False):
+            break
+    records = runtime.accounting.to_dict()
+    return EpisodeResult(summary=records["summary"], records=records,
+                         actions=np.asarray(actions, np.float32), steps=len(actions))

@@ -1,0 +1,210 @@
+"""When to start the next policy inference, and how its chunk joins the buffer: one Scheduler protocol.
+
+Timing rules (``../shared/notes/method.md``, "Scheduling"; control steps of dt = 1/30 s):
+
+* A chunk arrives at tick T_a and executes from its first action at T_a (``blend`` rule) or from
+  ``new[d:]`` (``drop_elapsed``). The gap g counts the actions executed since the last arrival; the
+  next inference starts at tick T_a + g from the observation of that tick and its chunk arrives d
+  ticks later. With ``blend``, the old chunk then still holds N = H - (g + d) actions, blended
+  with the new chunk's first N. Stall-free iff g <= H - d (``drop_elapsed``: g <= H - 2d).
+* ``event``: g = H - d unless the estimator (every ``estimator_every`` ticks, counted from the
+  arrival, never while an inference runs) exceeds the task threshold in ``consecutive`` evaluations
+  in a row; then inference starts at once (cause ``event``) with g_e < H - d.
+* ``fixed_gap``: estimator off, g fixed (the paper's ablations g in {0, 5, 25, 45}), blending.
+* ``sync``: g = H: the next inference starts when the chunk is used up; the robot holds for d ticks.
+* ``dynamicvla``: g = 0 (continuous inference), ``drop_elapsed``.
+* ``rtc``: g = 20, d = 8 (execution horizon s = g + d = 28); the policy is called with
+  ``inference_delay`` and the model-space leftover (lerobot's RTC guides the new chunk's first d
+  actions toward it), then ``drop_elapsed``.
+
+Usage:
+    sched = build_scheduler(SchedulerConfig(name="event"), threshold=0.02)
+    cause = sched.start_cause(steps_since_arrival=12, buffer_len=38, have_chunk=True)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+from eventvla.runtime.blending import MergeRule
+
+SCHEDULER_NAMES: tuple[str, ...] = ("event", "fixed_gap", "sync", "dynamicvla", "rtc")
+CAUSES: tuple[str, ...] = ("initial", "gap", "event")
+
+
+@dataclass(frozen=True)
+class SchedulerConfig:
+    """Parameters of one scheduler (``conf/scheduler/<name>.yaml`` holds the presets).
+
+    Attributes:
+        name: One of ``event``, ``fixed_gap``, ``sync``, ``dynamicvla``, ``rtc``.
+        horizon: Chunk length H (actions per chunk).
+        delay_steps: Planned inference delay d in control steps (sim time: exactly this).
+        gap_steps: Inference gap g in control steps; None = the scheduler's own default
+            (event: H - d; fixed_gap: 25; sync: H; dynamicvla: 0; rtc: 20).
+        beta: Decay of the blend weights.
+        control_hz: Control rate.
+        estimator_hz: Estimator rate; it runs every ``control_hz / estimator_hz`` control steps.
+        consecutive: Evaluations in a row above the threshold that declare an event.
+        execution_horizon: RTC's execution horizon s (passed to lerobot's RTC).
+    """
+
+    name: str = "event"
+    horizon: int = 50
+    delay_steps: int = 5
+    gap_steps: int | None = None
+    beta: float = 1.2
+    control_hz: float = 30.0
+    estimator_hz: float = 15.0
+    consecutive: int = 2
+    execution_horizon: int = 28
+
+    @property
+    def estimator_every(self) -> int:
+        """Control steps between two estimator evaluations (2 at 15 Hz of 30 Hz)."""
+        every = round(self.control_hz / self.estimator_hz)
+        if every < 1 or abs(every * self.estimator_hz - self.control_hz) > 1e-6 * self.control_hz:
+            raise ValueError(f"estimator_hz={self.estimator_hz} must divide control_hz={self.control_hz}")
+        return every
+
+
+@runtime_checkable
+class Scheduler(Protocol):
+    """What the runtime loop asks a scheduler each control tick (pure decisions, no I/O or clocks)."""
+
+    name: str
+    horizon: int
+    delay_steps: int
+    gap_steps: int
+    merge_rule: MergeRule
+    beta: float
+    uses_estimator: bool
+    estimator_every: int
+    guided: bool  # True: the policy is called with inference_delay and the leftover (RTC)
+    execution_horizon: int | None
+
+    def reset(self) -> None:
+        """Forgets the event state (a new anchor starts counting from zero)."""
+
+    def observe_score(self, score: float) -> bool:
+        """Feeds one estimator score; True once an event is declared."""
+
+    def start_cause(self, *, steps_since_arrival: int | None, buffer_len: int, have_chunk: bool) -> str | None:
+        """The cause (``initial``, ``gap``, ``event``) to start an inference at this tick, or None."""
+
+
+class ChunkScheduler:
+    """The one implementation behind all five schedulers: a gap, a merge rule, optionally events.
+
+    Args:
+        name: Label recorded in the accounting.
+        horizon: H.
+        delay_steps: Planned d.
+        gap_steps: g (actions executed from the current chunk before the next inference starts).
+        merge_rule: ``blend`` or ``drop_elapsed``.
+        beta: Blend decay.
+        threshold: Event threshold (per task); None disables the estimator.
+        consecutive: Evaluations in a row above ``threshold`` that declare an event.
+        estimator_every: Control steps between estimator evaluations.
+        guided: Whether the policy gets RTC's ``inference_delay`` and leftover.
+        execution_horizon: RTC's s (guided only).
+    """
+
+    def __init__(self, name: str, horizon: int, delay_steps: int, gap_steps: int, merge_rule: MergeRule,
+                 beta: float = 1.2, threshold: float | None = None, consecutive: int = 2,
+                 estimator_every: int = 2, guided: bool = False, execution_horizon: int | None = None):
+        if horizon < 1 or delay_steps < 0 or gap_steps < 0:
+            raise ValueError(f"{name}: need horizon >= 1, delay_steps >= 0, gap_steps >= 0 "
+                             f"(got H={horizon}, d={delay_steps}, g={gap_steps})")
+        if delay_steps >= horizon:
+            raise ValueError(f"{name}: delay_steps={delay_steps} must be below horizon={horizon}")
+        if gap_steps > horizon:
+            raise ValueError(f"{name}: gap_steps={gap_steps} exceeds the chunk (horizon={horizon})")
+        if estimator_every < 1 or consecutive < 1:
+            raise ValueError(f"{name}: estimator_every and consecutive must be >= 1")
+        self.name, self.horizon, self.delay_steps, self.gap_steps = name, horizon, delay_steps, gap_steps
+        self.merge_rule: MergeRule = merge_rule
+        self.beta, self.threshold, self.consecutive = beta, threshold, consecutive
+        self.uses_estimator = threshold is not None
+        self.estimator_every = estimator_every
+        self.guided, self.execution_horizon = guided, execution_horizon
+        self._trigger = None
+        self.reset()
+
+    @property
+    def stall_free(self) -> bool:
+        """Whether the next chunk always arrives before the buffer runs out (planned delay)."""
+        budget = self.horizon - self.delay_steps if self.merge_rule == "blend" else self.horizon - 2 * self.delay_steps
+        return self.gap_steps <= budget
+
+    def reset(self) -> None:
+        if self.uses_estimator:
+            if self._trigger is None:
+                # the two-consecutive rule is the events package's one piece of code, shared with
+                # the offline calibration
+                from eventvla.events.trigger import EventTrigger
+
+                self._trigger = EventTrigger(self.threshold, count=self.consecutive)
+            self._trigger.reset()
+        self._event = False
+
+    def observe_score(self, score: float) -> bool:
+        if self._trigger is None:
+            raise RuntimeError(f"scheduler {self.name!r} has no estimator (threshold is None)")
+        self._event = bool(self._trigger.update(float(score))) or self._event
+        return self._event
+
+    def start_cause(self, *, steps_since_arrival: int | None, buffer_len: int, have_chunk: bool) -> str | None:
+        if not have_chunk:
+            return "initial"
+        if self._event:
+            return "event"
+        if steps_since_arrival is not None and steps_since_arrival >= self.gap_steps:
+            return "gap"
+        return None
+
+    def __repr__(self) -> str:
+        return (f"ChunkScheduler({self.name!r}, H={self.horizon}, d={self.delay_steps}, g={self.gap_steps}, "
+                f"merge={self.merge_rule}, threshold={self.threshold})")
+
+
+_DEFAULT_GAP = {"fixed_gap": 25, "dynamicvla": 0, "rtc": 20}
+
+
+def build_scheduler(cfg: SchedulerConfig, threshold: float | None = None) -> ChunkScheduler:
+    """The scheduler ``cfg.name`` with ``cfg``'s parameters.
+
+    Args:
+        cfg: Scheduler parameters.
+        threshold: The task's event threshold (``event`` only; required there).
+
+    Raises:
+        ValueError: Unknown name, missing threshold for ``event``, or inconsistent parameters.
+    """
+    h, d = cfg.horizon, cfg.delay_steps
+    common = dict(horizon=h, delay_steps=d, beta=cfg.beta)
+    if cfg.name == "event":
+        if threshold is None:
+            raise ValueError("scheduler 'event' needs the task's event threshold (thresholds.json)")
+        gap = h - d if cfg.gap_steps is None else cfg.gap_steps
+        return ChunkScheduler("event", gap_steps=gap, merge_rule="blend", threshold=threshold,
+                              consecutive=cfg.consecutive, estimator_every=cfg.estimator_every, **common)
+    if cfg.name == "sync":
+        return ChunkScheduler("sync", gap_steps=h if cfg.gap_steps is None else cfg.gap_steps,
+                              merge_rule="blend", **common)
+    if cfg.name in ("fixed_gap", "dynamicvla", "rtc"):
+        gap = _DEFAULT_GAP[cfg.name] if cfg.gap_steps is None else cfg.gap_steps
+        rule: MergeRule = "blend" if cfg.name == "fixed_gap" else "drop_elapsed"
+        rtc = cfg.name == "rtc"
+        return ChunkScheduler(cfg.name, gap_steps=gap, merge_rule=rule, guided=rtc,
+                              execution_horizon=cfg.execution_horizon if rtc else None, **common)
+    raise ValueError(f"unknown scheduler {cfg.name!r}; expected one of {SCHEDULER_NAMES}")
+
+
+def scheduler_params(cfg: SchedulerConfig) -> dict:
+    """The scheduler parameters as recorded in the bundle (``bundle.json["scheduler"]``)."""
+    out = dataclasses.asdict(cfg)
+    out["estimator_every"] = cfg.estimator_every
+    return out
