@@ -1,0 +1,71 @@
+"""``eventvla import-logs PATH... --output DIR``: teleop logs -> LeRobot v3 dataset.
+
+Usage:
+    eventvla import-logs runs/x/logs --output runs/x/dataset topic_map=sim workers=2
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from eventvla.cli.common import PrintConfig, execute, register_schema
+
+
+def register(app: typer.Typer) -> None:
+    register_schema("import_logs", "eventvla.ingest.config:ImportConfig", argv=("import-logs",))
+
+    @app.command("import-logs")
+    def import_logs(
+        paths: Annotated[list[str] | None, typer.Argument(
+            help="Log files (.mcap, .bag), rosbag2 folders, or folders searched for logs; then Hydra "
+                 "overrides key=value (e.g. topic_map=sim condition=static use_videos=false).",
+            show_default=False)] = None,
+        output: Annotated[str | None, typer.Option("--output", "-o", help="Dataset root to create.")] = None,
+        dry_run: Annotated[bool, typer.Option("--dry-run", help="Validate and report; write nothing.")] = False,
+        skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Skip bad logs/episodes (exit code 4).")] = False,
+        workers: Annotated[int | None, typer.Option("--workers", help="Decoding processes.")] = None,
+        print_config: PrintConfig = False,
+    ) -> None:
+        """Import ROS 2 MCAP files, ROS 1 bags and rosbag2 folders into a LeRobot v3 dataset.
+
+        Every stream is resampled onto one fixed-fps grid (sample-and-hold with a max age per
+        stream); writes meta/eventvla_episodes.jsonl and import_summary.json. Exit codes: 0 clean,
+        1 bad input, 2 usage/config error, 3 recovered with loss (damaged MCAP), 4 bad episodes
+        skipped (--skip-bad).
+        """
+        from eventvla.ingest.config import ImportConfig
+
+        logs = [p for p in paths or [] if "=" not in p]
+        overrides = [p for p in paths or [] if "=" in p]
+        extra = [f"inputs=[{','.join(_quote(p) for p in logs)}]"] if logs else []
+        extra += [f"output_dir={_quote(output)}"] if output else []
+        extra += ["dry_run=true"] * dry_run + ["skip_bad=true"] * skip_bad
+        extra += [f"workers={workers}"] if workers is not None else []
+        execute("import_logs", ImportConfig, _run, overrides, print_config, extra=extra)
+
+
+def _quote(value: str) -> str:
+    """A path as a Hydra string literal (paths may hold characters the override grammar reserves)."""
+    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def _run(cfg) -> None:
+    import json
+
+    from eventvla.ingest.importer import import_logs
+
+    report = import_logs(cfg)
+    verb = "would import" if report.dry_run else "imported"
+    typer.echo(f"{verb} {report.episodes} episode(s), {report.frames} frames "
+               f"({report.frames_dropped} dropped) from {report.logs} log(s)"
+               + ("" if report.dry_run else f" into {report.output_dir}"))
+    for loss in report.losses:
+        typer.secho(f"recovered with loss: {loss['source']}: {json.dumps({k: v for k, v in loss.items() if k != 'source'})}",
+                    fg="yellow", err=True)
+    for s in report.skipped:
+        where = s["source"] + (f" (episode {s['episode']} of the log)" if s.get("episode") is not None else "")
+        typer.secho(f"skipped: {where}: {s['reason']}", fg="yellow", err=True)
+    if report.exit_code:
+        raise typer.Exit(report.exit_code)

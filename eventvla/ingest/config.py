@@ -1,0 +1,157 @@
+"""The schema of ``eventvla import-logs``: the topic map (which topic feeds which LeRobot feature)
+and the import options. The dataclasses hold every field and default; ``conf/import_logs.yaml`` and
+the presets in ``conf/topic_map/`` hold only differences.
+
+Usage:
+    cfg = load_config("import_logs", ImportConfig, ["topic_map=sim", "inputs=[runs/x/logs]"])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+#: What to do with a grid frame where a stream has no sample young enough (see resample.py).
+ON_MISSING = ("drop", "reject")
+
+
+# CameraSpec and EventSpec are values of dict fields: OmegaConf builds such elements during the merge
+# from their (frozen -> read-only) type, after load_config has made the schema writable, so these two
+# cannot be frozen. They are still never mutated.
+@dataclass
+class CameraSpec:
+    """One camera: ``sensor_msgs/Image`` (rgb8, bgr8, mono8) or ``sensor_msgs/CompressedImage``
+    (jpeg, png) -> ``observation.images.<name>``.
+
+    Attributes:
+        topic: The image topic.
+        max_age_s: A frame may hold the latest image up to this old (s); older means missing.
+    """
+
+    topic: str = ""
+    max_age_s: float = 0.05
+
+
+@dataclass(frozen=True)
+class VectorSpec:
+    """A float vector stream (state or action).
+
+    Attributes:
+        topic: ``sensor_msgs/JointState``, ``geometry_msgs/PoseStamped`` or ``std_msgs/Float64MultiArray``.
+        field: JointState: ``position`` | ``velocity`` | ``effort``; PoseStamped: ``position``
+            (x y z) | ``pose`` (x y z qx qy qz qw); Float64MultiArray: ``data``.
+        names: JointState: the joints to take, in this order (empty: all, in message order).
+            Float64MultiArray: one name per element (empty: ``d0 d1 ...``). Becomes the feature's names.
+        max_age_s: A frame may hold the latest sample up to this old (s).
+    """
+
+    topic: str = ""
+    names: list[str] = field(default_factory=list)
+    max_age_s: float = 0.05
+    field: str = "position"  # last: the attribute shadows dataclasses.field in the class body
+
+
+@dataclass  # not frozen: see CameraSpec
+class EventSpec:
+    """A sparse event stream carried as ``event.<name>`` (int8, 1 on the frame of the event).
+
+    Attributes:
+        topic: ``std_msgs/String`` holding JSON (the sim world's ``/sim/perturbation``).
+        kind_field: The JSON field naming the kind of event (kept in the sidecar).
+    """
+
+    topic: str = ""
+    kind_field: str = "kind"
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Where episodes start and where their task, instruction and condition come from.
+
+    Precedence, lowest to highest: ``defaults``, ``filename_pattern``, the MCAP metadata record
+    ``metadata_name``, the ``info_topic`` message, the command line (``task=``, ``instruction=``,
+    ``condition=``).
+
+    Attributes:
+        marker_topic: Each message on this topic starts a new episode (by log time); messages
+            before the first marker are ignored. Empty: one episode per log.
+        info_topic: ``std_msgs/String`` JSON with ``task``, ``instruction``, ``condition``.
+        metadata_name: Name of an MCAP metadata record holding the same keys.
+        filename_pattern: Regex searched in the log's path; named groups ``task``, ``condition``,
+            ``instruction`` fill those fields (e.g. ``(?P<task>\\w+)/(?P<condition>static|dynamic)/``).
+        defaults: Values used when no source gives one.
+    """
+
+    marker_topic: str = ""
+    info_topic: str = ""
+    metadata_name: str = ""
+    filename_pattern: str = ""
+    defaults: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TopicMap:
+    """Which topic feeds which LeRobot feature (a preset of the ``topic_map`` config group).
+
+    Attributes:
+        name: The preset's name (recorded in the import summary).
+        robot_type: LeRobot's ``robot_type``.
+        fps: Rate of the frame grid every stream is resampled to (Hz).
+        image_size: ``[height, width]`` every camera is resized to.
+        grid_phase: The grid starts this fraction of a period after the latest first stamp, so that
+            stamp jitter below half a period never makes a 30 Hz stream skip or repeat a sample.
+        cameras: Camera name -> spec (feature ``observation.images.<name>``, stamps ``stamp.<name>``).
+        state: ``observation.state`` (stamps ``stamp.state``).
+        action: ``action`` (stamps ``stamp.action``).
+        events: Event name -> spec (feature ``event.<name>``).
+        episode: Episode boundaries and metadata sources.
+    """
+
+    name: str = "custom"
+    robot_type: str = "unknown"
+    fps: int = 30
+    image_size: list[int] = field(default_factory=lambda: [64, 64])
+    grid_phase: float = 0.5
+    cameras: dict[str, CameraSpec] = field(default_factory=dict)
+    state: VectorSpec = field(default_factory=VectorSpec)
+    action: VectorSpec = field(default_factory=VectorSpec)
+    events: dict[str, EventSpec] = field(default_factory=dict)
+    episode: EpisodeSpec = field(default_factory=EpisodeSpec)
+
+
+@dataclass(frozen=True)
+class ImportConfig:
+    """Options of ``eventvla import-logs``.
+
+    Attributes:
+        inputs: Log files (``.mcap``, ``.bag``) or folders (rosbag2 folders, or folders searched
+            recursively for logs).
+        output_dir: The LeRobot dataset root to create.
+        repo_id: LeRobot ``repo_id`` recorded in the dataset.
+        topic_map: The topic map (choose a preset with ``topic_map=<name>``).
+        task: Task name for every episode (overrides the log's).
+        instruction: Instruction for every episode (overrides the log's).
+        condition: ``static`` or ``dynamic`` for every episode (overrides the log's).
+        on_missing: ``drop`` the frames where a stream is older than its max age, or ``reject``
+            the episode.
+        min_frames: An episode with fewer frames kept is rejected.
+        use_videos: Store cameras as videos (AV1); false stores PNG images in the Parquet files.
+        workers: Processes decoding and resampling logs in parallel (1: in this process).
+        skip_bad: Skip bad logs or episodes (listed in the summary, exit code 4) instead of failing.
+        dry_run: Decode and validate everything, report, write nothing.
+        overwrite: Replace an existing ``output_dir``.
+    """
+
+    inputs: list[str] = field(default_factory=list)
+    output_dir: str = "dataset"
+    repo_id: str = "eventvla/dataset"
+    topic_map: TopicMap = field(default_factory=TopicMap)
+    task: str = ""
+    instruction: str = ""
+    condition: str = ""
+    on_missing: str = "drop"
+    min_frames: int = 2
+    use_videos: bool = True
+    workers: int = 2
+    skip_bad: bool = False
+    dry_run: bool = False
+    overwrite: bool = False

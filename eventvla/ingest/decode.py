@@ -1,0 +1,288 @@
+"""One log -> its episodes, validated and resampled onto the frame grid (runs in a worker process).
+
+Usage:
+    result = decode_log(Path("logs/pick_place/static/ep000001.mcap"), cfg)
+    for ep in result.episodes: ep.frames["observation.state"]  # (T, 4) float32
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eventvla.episodes import CONDITIONS
+from eventvla.ingest import messages as M
+from eventvla.ingest.config import ImportConfig
+from eventvla.ingest.errors import LogError
+from eventvla.ingest.readers import RawMessage, read_log
+from eventvla.ingest.resample import event_frames, hold, latency_stats, make_grid
+
+
+@dataclass
+class Episode:
+    """One resampled episode: LeRobot feature key -> per-frame array, plus what the sidecar needs."""
+
+    source: str
+    log_episode: int
+    task: str
+    instruction: str
+    condition: str
+    frames: dict[str, np.ndarray]
+    events: dict[str, list[tuple[int, str]]]
+    summary: dict[str, Any]
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frames["observation.state"])
+
+
+@dataclass
+class LogResult:
+    """What a worker sends back for one log."""
+
+    path: str
+    episodes: list[Episode] = field(default_factory=list)
+    skipped: list[dict] = field(default_factory=list)  # bad episodes (skip_bad) or the whole log
+    loss: dict | None = None
+    names: dict[str, list[str]] = field(default_factory=dict)
+
+
+def decode_log(path: Path, cfg: ImportConfig) -> LogResult:
+    """Reads, splits, validates and resamples one log.
+
+    Raises:
+        LogError: the log (or, without ``skip_bad``, one of its episodes) is bad.
+    """
+    tm = cfg.topic_map
+    streams = {**{name: c.topic for name, c in tm.cameras.items()}, "state": tm.state.topic,
+               "action": tm.action.topic}
+    for name, topic in streams.items():
+        if not topic:
+            raise LogError(str(path), f"topic map {tm.name!r} gives no topic for stream {name!r}")
+    extra = [e.topic for e in tm.events.values()] + [tm.episode.marker_topic, tm.episode.info_topic]
+    log = read_log(path, set(streams.values()) | {t for t in extra if t})
+    if not log.messages:
+        has = sorted(log.topic_types) or "none"
+        raise LogError(str(path), f"empty log: no messages on the mapped topics (topics in the log: {has})")
+    by_topic: dict[str, list[RawMessage]] = {}
+    for m in log.messages:
+        by_topic.setdefault(m.topic, []).append(m)
+    for msgs in by_topic.values():
+        msgs.sort(key=lambda m: m.log_time_ns)  # a linear MCAP scan yields chunk order, not time order
+    for name, topic in streams.items():
+        if not by_topic.get(topic):
+            raise LogError(str(path), f"missing topic {topic} (stream {name!r} of topic map {tm.name!r}); "
+                           f"topics in the log: {sorted(log.topic_types)}")
+    _check_types(path, tm, streams, by_topic)
+
+    result = LogResult(str(path), loss=log.loss)
+    file_info = _file_info(path, cfg, log.metadata)
+    for i, (start, end, marker_info) in enumerate(_windows(tm.episode.marker_topic, by_topic)):
+        try:
+            window = {t: [m for m in msgs if start <= m.log_time_ns < end] for t, msgs in by_topic.items()}
+            ep = _episode(path, i, cfg, streams, window, {**file_info, **marker_info}, result.names)
+            result.episodes.append(ep)
+        except LogError as err:
+            if not cfg.skip_bad:
+                raise
+            result.skipped.append({"source": str(path), "episode": i, "reason": err.problem})
+    return result
+
+
+def _check_types(path, tm, streams, by_topic) -> None:
+    for name, topic in streams.items():
+        msgtype = by_topic[topic][0].msgtype
+        allowed = M.IMAGE_TYPES if name in tm.cameras else M.VECTOR_TYPES
+        if msgtype not in allowed:
+            raise LogError(str(path), f"topic {topic}: unknown message type {msgtype} for stream {name!r} "
+                           f"(expected one of {allowed})")
+    for topic in [e.topic for e in tm.events.values()] + [tm.episode.marker_topic, tm.episode.info_topic]:
+        if topic and by_topic.get(topic) and by_topic[topic][0].msgtype not in M.STRING_TYPES:
+            raise LogError(str(path), f"topic {topic}: unknown message type {by_topic[topic][0].msgtype} "
+                           f"(expected std_msgs/msg/String holding JSON)")
+
+
+def _windows(marker_topic: str, by_topic) -> list[tuple[int, int, dict]]:
+    """Episode windows in log time: one per marker message, or the whole log."""
+    markers = by_topic.get(marker_topic, []) if marker_topic else []
+    if not markers:
+        return [(-(2**63), 2**63, {})]
+    times = [m.log_time_ns for m in markers] + [2**63]
+    infos = []
+    for m in markers:
+        try:
+            infos.append({k: str(v) for k, v in M.json_string(m.msg, m.msgtype).items()})
+        except ValueError:
+            infos.append({})
+    return [(times[i], times[i + 1], infos[i]) for i in range(len(markers))]
+
+
+def _file_info(path: Path, cfg: ImportConfig, metadata: dict) -> dict[str, str]:
+    spec = cfg.topic_map.episode
+    info = dict(spec.defaults)
+    if spec.filename_pattern:
+        match = re.search(spec.filename_pattern, str(path))
+        if match:
+            info.update({k: v for k, v in match.groupdict().items() if v})
+    if spec.metadata_name and spec.metadata_name in metadata:
+        info.update(metadata[spec.metadata_name])
+    return info
+
+
+def _stamps(path, i, topic, msgs) -> tuple[np.ndarray, int]:
+    """Header stamps (s), log time where a stamp is zero; raises if they go backwards."""
+    header = np.array([M.header_stamp_s(m.msg) for m in msgs])
+    log_s = np.array([m.log_time_ns * 1e-9 for m in msgs])
+    zero = header == 0.0
+    stamps = np.where(zero, log_s, header)
+    back = np.flatnonzero(np.diff(stamps) < 0)
+    if len(back):
+        j = int(back[0]) + 1
+        raise LogError(str(path), f"topic {topic}: stamps go backwards at message {j} "
+                       f"({stamps[j]:.6f} s after {stamps[j - 1]:.6f} s)", i)
+    return stamps, int(zero.sum())
+
+
+def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Episode:
+    tm = cfg.topic_map
+    info = {**info, **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
+                                         ("condition", cfg.condition)) if v}}
+    if tm.episode.info_topic and tm.episode.info_topic != tm.episode.marker_topic:
+        for m in window.get(tm.episode.info_topic, [])[:1]:
+            info = {**info, **{k: str(v) for k, v in M.json_string(m.msg, m.msgtype).items()},
+                    **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
+                                         ("condition", cfg.condition)) if v}}
+    for key in ("task", "instruction", "condition"):
+        if not info.get(key):
+            raise LogError(str(path), f"no {key} for the episode: give it in the log ({tm.episode.info_topic or 'info topic'}"
+                           f", metadata {tm.episode.metadata_name or '-'}), the file name pattern or {key}=...", i)
+    if info["condition"] not in CONDITIONS:
+        raise LogError(str(path), f"condition {info['condition']!r}, expected one of {CONDITIONS}", i)
+
+    stamps, samples, zero_stamps, sizes = {}, {}, {}, tuple(tm.image_size)
+    for name, topic in streams.items():
+        msgs = window.get(topic, [])
+        if not msgs:
+            raise LogError(str(path), f"missing topic {topic}: no messages in this episode", i)
+        stamps[name], zero_stamps[name] = _stamps(path, i, topic, msgs)
+        if name in tm.cameras:
+            first = M.image_signature(msgs[0].msg, msgs[0].msgtype)
+            for j, m in enumerate(msgs):
+                sig = M.image_signature(m.msg, m.msgtype)
+                if sig != first:
+                    raise LogError(str(path), f"topic {topic}: image encoding/shape changed mid-log at message "
+                                   f"{j}: {first[1:]} -> {sig[1:]}", i)
+            samples[name] = msgs
+        else:
+            spec = tm.state if name == "state" else tm.action
+            samples[name] = _vectors(path, i, topic, spec, msgs, names_out, name)
+
+    grid = make_grid(stamps, tm.fps, tm.grid_phase)
+    if len(grid) == 0:
+        raise LogError(str(path), "streams do not overlap in time (no frame where every stream has started)", i)
+    held, ok_all, missing = {}, np.ones(len(grid), bool), {}
+    for name in streams:
+        spec = tm.cameras.get(name) or (tm.state if name == "state" else tm.action)
+        index, ok, age = hold(stamps[name], grid, spec.max_age_s)
+        held[name] = (index, age)
+        missing[name] = int((~ok).sum())
+        ok_all &= ok
+    if cfg.on_missing == "reject" and not ok_all.all():
+        worst = {k: v for k, v in missing.items() if v}
+        raise LogError(str(path), f"{int((~ok_all).sum())} of {len(grid)} frames miss a stream beyond its max "
+                       f"age (per stream: {worst}); on_missing=reject", i)
+    keep = np.flatnonzero(ok_all)
+    if len(keep) < cfg.min_frames:
+        raise LogError(str(path), f"only {len(keep)} frames kept of {len(grid)} (min_frames={cfg.min_frames}); "
+                       f"frames missing per stream: {missing}", i)
+
+    frames: dict[str, np.ndarray] = {}
+    for name in streams:
+        index = held[name][0][keep]
+        if name in tm.cameras:
+            frames[f"observation.images.{name}"] = _images(path, i, streams[name], samples[name], index, sizes)
+        else:
+            key = "observation.state" if name == "state" else "action"
+            frames[key] = samples[name][index].astype(np.float32)
+        frames[f"stamp.{name}"] = stamps[name][index].reshape(-1, 1)
+    events, lost_events = {}, {}
+    for ename, espec in tm.events.items():
+        msgs = window.get(espec.topic, [])
+        times = np.array([M.header_stamp_s(m.msg) or m.log_time_ns * 1e-9 for m in msgs])
+        kinds = [str(M.json_string(m.msg, m.msgtype).get(espec.kind_field, "")) for m in msgs]
+        at = event_frames(times, grid[keep]) if len(msgs) else np.zeros(0, int)
+        column = np.zeros((len(keep), 1), np.int8)
+        column[at[at >= 0], 0] = 1
+        frames[f"event.{ename}"] = column
+        events[ename] = [(int(f), k) for f, k in zip(at, kinds, strict=True) if f >= 0]
+        lost_events[ename] = int((at < 0).sum())
+    summary = {
+        "log_episode": i, "frames_grid": len(grid), "frames_kept": int(len(keep)),
+        "frames_dropped": int(len(grid) - len(keep)), "missing_per_stream": missing,
+        "zero_stamps_fallback": {k: v for k, v in zero_stamps.items() if v},
+        "latency": {name: {**latency_stats(held[name][1][keep]), **_transport(window[streams[name]])}
+                    for name in streams},
+        "events_after_last_frame": {k: v for k, v in lost_events.items() if v},
+        "grid_start_s": round(float(grid[0]), 6), "log_info": {k: v for k, v in info.items()
+                                                               if k not in ("task", "instruction", "condition")},
+    }
+    return Episode(str(path), i, info["task"], info["instruction"], info["condition"], frames, events, summary)
+
+
+def _transport(msgs: list[RawMessage]) -> dict[str, float]:
+    """Log time minus header stamp (ms): how late samples were logged (0 for zero stamps)."""
+    d = np.array([(m.log_time_ns * 1e-9 - M.header_stamp_s(m.msg)) * 1e3 for m in msgs
+                  if M.header_stamp_s(m.msg)])
+    if not len(d):
+        return {"log_minus_stamp_mean_ms": 0.0}
+    return {"log_minus_stamp_mean_ms": round(float(d.mean()), 3),
+            "log_minus_stamp_max_ms": round(float(d.max()), 3)}
+
+
+def _vectors(path, i, topic, spec, msgs, names_out, name) -> np.ndarray:
+    try:
+        names = M.vector_names(msgs[0].msg, msgs[0].msgtype, spec.field, list(spec.names))
+    except ValueError as err:
+        raise LogError(str(path), f"topic {topic}: {err}", i) from err
+    if names_out.setdefault(name, names) != names:
+        raise LogError(str(path), f"topic {topic}: names {names} differ from an earlier episode's "
+                       f"{names_out[name]}", i)
+    out = np.empty((len(msgs), len(names)), np.float64)
+    for j, m in enumerate(msgs):
+        try:
+            if m.msgtype != msgs[0].msgtype:
+                raise ValueError(f"message type changed mid-log: {msgs[0].msgtype} -> {m.msgtype}")
+            if not spec.names and m.msgtype == "sensor_msgs/msg/JointState" and list(m.msg.name) != names:
+                raise ValueError(f"shape changed mid-log: joint names {names} -> {list(m.msg.name)}")
+            out[j] = M.vector(m.msg, m.msgtype, spec.field, names)
+        except ValueError as err:
+            raise LogError(str(path), f"topic {topic}: message {j}: {err}", i) from err
+    bad = np.flatnonzero(~np.isfinite(out).all(axis=1))
+    if len(bad):
+        j = int(bad[0])
+        raise LogError(str(path), f"topic {topic}: NaN/Inf in {spec.field} at message {j} "
+                       f"(values {out[j].tolist()}); {len(bad)} such message(s)", i)
+    return out
+
+
+def _images(path, i, topic, msgs, index, size_hw) -> np.ndarray:
+    """Decodes only the samples the grid uses, each once (a held sample repeats)."""
+    cache: dict[int, np.ndarray] = {}
+    first_hw = None
+    out = np.empty((len(index), *size_hw, 3), np.uint8)
+    for k, j in enumerate(index.tolist()):
+        if j not in cache:
+            try:
+                cache[j], hw = M.decode_image(msgs[j].msg, msgs[j].msgtype, size_hw)
+            except ValueError as err:
+                raise LogError(str(path), f"topic {topic}: message {j}: {err}", i) from err
+            first_hw = first_hw or hw
+            if hw != first_hw:
+                raise LogError(str(path), f"topic {topic}: image shape changed mid-log at message {j}: "
+                               f"{first_hw} -> {hw}", i)
+        out[k] = cache[j]
+    return out
