@@ -1,0 +1,190 @@
+"""A scripted teleoperator that completes both tasks and reacts to scene changes like a person.
+
+The operator perceives the scene (cube, plate, hand positions) with a reaction delay: every plan
+is made from the snapshot taken ``reaction_delay_s`` ago, so after a perturbation the commanded
+path keeps going where it went for the delay, then changes. Motion is smooth: the command follows
+the plan's waypoint with bounded speed and acceleration (drawn per episode, with a little low-pass
+hand tremor), and the xy path detours around the operator's hand when it blocks the way.
+
+Usage:
+    teleop = ScriptedTeleop(world, reaction_delay_s=0.3, seed=3)
+    obs = world.reset()
+    while not world.done:
+        obs = world.step(teleop.act(obs))
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from eventvla.sim.scene import CONTROL_HZ, CUBE_HALF, OBSTACLE_PARK, PLATE_HALF_HEIGHT
+from eventvla.sim.world import Observation, World
+
+_DT = 1.0 / CONTROL_HZ
+
+
+class ScriptedTeleop:
+    """Phase machine (approach, descend, close, lift, transport, lower, release, retreat).
+
+    Args:
+        world: The world it operates; only its scene snapshot is read (through the delay).
+        reaction_delay_s: Perception delay (s); rounded to whole control steps.
+        seed: Per-episode variation of speed, acceleration, heights, clearance and dwell times.
+
+    Attributes:
+        plan_log: ``(t, waypoint xyz, phase)`` per control step: the plan the command follows.
+        phase: Current phase name.
+    """
+
+    def __init__(self, world: World, reaction_delay_s: float = 0.3, seed: int = 0):
+        if reaction_delay_s < 0:
+            raise ValueError(f"reaction_delay_s={reaction_delay_s}: expected >= 0")
+        self.world = world
+        self.delay_steps = int(round(reaction_delay_s * CONTROL_HZ))
+        rng = np.random.default_rng([seed, 7919])
+        self.rng = rng
+        self.vmax = rng.uniform(0.2, 0.25)             # m/s
+        self.amax = rng.uniform(1.2, 1.6)              # m/s^2
+        self.hover_dz = rng.uniform(0.06, 0.08)        # above the cube before descending
+        self.carry_z = rng.uniform(0.1, 0.125)
+        self.clearance = rng.uniform(0.085, 0.095)       # gripper centre to hand centre (m)
+        self.close_s = rng.uniform(0.25, 0.4)
+        self.release_s = rng.uniform(0.2, 0.3)
+        self.tremor = rng.uniform(0.0005, 0.0015)      # m, low-pass noise amplitude
+        self._snapshots: deque = deque(maxlen=self.delay_steps + 1)
+        self.plan_log: list[tuple[float, np.ndarray, str]] = []
+        self.phase = ""
+        self._cmd: np.ndarray | None = None
+        self._vel = np.zeros(3)
+        self._noise = np.zeros(3)
+        self._grip = 1.0
+        self._phase_t = 0.0
+        self._side: tuple[tuple[float, float], float] | None = None
+        self._lower_xy: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ public
+    def act(self, obs: Observation) -> np.ndarray:
+        """The command ``[x, y, z, gripper]`` for this control step."""
+        self._snapshots.append(self.world.scene_snapshot())
+        seen = self._snapshots[0]  # the oldest kept = reaction_delay_s ago (or the first one)
+        if self._cmd is None:
+            self._cmd = obs.state[:3].astype(np.float64).copy()
+            self._grip = float(obs.state[3] > 0.75)
+            self._enter("transport" if self.world.layout.holding else "approach", obs.t)
+            if self.world.layout.holding:
+                self.carry_z = float(obs.state[2])
+                self._grip = 0.0
+        waypoint, speed_dist = self._plan(obs, seen)
+        self._move(waypoint, speed_dist)
+        self.plan_log.append((obs.t, waypoint.copy(), self.phase))
+        self._noise = 0.85 * self._noise + 0.15 * self.rng.normal(0.0, self.tremor, 3)
+        return np.array([*(self._cmd + self._noise), self._grip], dtype=np.float32)
+
+    # ---------------------------------------------------------------- planning
+    def _enter(self, phase: str, t: float) -> None:
+        self.phase, self._phase_t = phase, t
+
+    def _plan(self, obs: Observation, seen: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+        t, state = obs.t, obs.state
+        cube, plate, obstacle = seen["cube"], seen["plate"][:2], seen["obstacle"][:2]
+        here = self._cmd
+        place_z = 2 * PLATE_HALF_HEIGHT + CUBE_HALF + 0.006
+        if self.phase in ("lift", "transport", "lower") and state[3] < 0.2 and not self.world.layout.holding:
+            self._grip = 1.0  # the cube slipped out: start over
+            self._enter("approach", t)
+        phase = self.phase
+        if phase == "approach":
+            goal = np.array([cube[0], cube[1], cube[2] + self.hover_dz])
+            if self._arrived(goal):
+                self._enter("descend", t)
+            return self._detour(goal, obstacle)
+        if phase == "descend":
+            goal = np.array([cube[0], cube[1], cube[2]])
+            if self._arrived(goal) and abs(state[2] - goal[2]) < 0.004:
+                self._grip = 0.0
+                self._enter("close", t)
+            return goal, self._dist(goal)
+        if phase == "close":
+            if t - self._phase_t >= self.close_s:
+                self._enter("lift", t)
+            return here.copy(), 0.0
+        if phase == "lift":
+            goal = np.array([here[0], here[1], self.carry_z])
+            if here[2] > self.carry_z - 0.02:
+                self._enter("transport", t)
+            return goal, self._dist(goal)
+        if phase == "transport":
+            goal = np.array([plate[0], plate[1], self.carry_z])
+            if self._arrived(goal, tol=0.006):
+                self._lower_xy = plate.copy()
+                self._enter("lower", t)
+            return self._detour(goal, obstacle)
+        if phase == "lower":
+            if np.linalg.norm(plate - self._lower_xy) > 0.015:  # the plate went away: follow it
+                self._enter("transport", t)
+                return self._plan(obs, seen)
+            goal = np.array([plate[0], plate[1], place_z])
+            if self._arrived(goal) and abs(state[2] - place_z) < 0.006:
+                self._grip = 1.0
+                self._enter("release", t)
+            return goal, self._dist(goal)
+        if phase == "release":
+            if t - self._phase_t >= self.release_s:
+                self._enter("retreat", t)
+            return here.copy(), 0.0
+        goal = np.array([here[0], here[1], place_z + 0.08])  # retreat, then hold
+        return goal, self._dist(goal)
+
+    def _detour(self, goal: np.ndarray, obstacle: np.ndarray) -> tuple[np.ndarray, float]:
+        """The waypoint toward ``goal``: a point beside the hand when it blocks the straight xy path."""
+        here = self._cmd
+        if np.linalg.norm(obstacle - OBSTACLE_PARK[:2]) < 1e-6:
+            return goal, self._dist(goal)
+        p, g = here[:2], goal[:2]
+        seg = g - p
+        length = float(np.linalg.norm(seg))
+        if length < 1e-6:
+            return goal, self._dist(goal)
+        u = float(np.clip((obstacle - p) @ seg / length**2, 0.0, 1.0))
+        closest = p + u * seg
+        if np.linalg.norm(obstacle - closest) >= self.clearance or np.linalg.norm(obstacle - g) < 1e-6:
+            return goal, self._dist(goal)
+        normal = np.array([-seg[1], seg[0]]) / length
+        key = (round(float(obstacle[0]), 2), round(float(obstacle[1]), 2))
+        if self._side is None or self._side[0] != key:
+            side = np.sign(normal @ (closest - obstacle)) or -np.sign(normal @ obstacle) or 1.0
+            via = obstacle + side * normal * self.clearance * 1.3
+            if abs(via[1]) > 0.23 or abs(via[0]) > 0.28:
+                side = -side
+            self._side = (key, float(side))
+        via_xy = obstacle + self._side[1] * normal * self.clearance * 1.3
+        via = np.array([via_xy[0], via_xy[1], goal[2]])
+        # Near a hand in the way people slow down: brake as if the goal were close.
+        caution = max(float(np.linalg.norm(obstacle - p)) - self.clearance, 0.0) * 2.0 + 0.02
+        return via, min(self._dist(via) + float(np.linalg.norm(goal - via)), caution)
+
+    # ------------------------------------------------------------------ motion
+    def _dist(self, goal: np.ndarray) -> float:
+        return float(np.linalg.norm(goal - self._cmd))
+
+    def _arrived(self, goal: np.ndarray, tol: float = 0.002) -> bool:
+        return self._dist(goal) < tol and float(np.linalg.norm(self._vel)) < 0.03
+
+    def _move(self, waypoint: np.ndarray, speed_dist: float) -> None:
+        """Advances the command toward ``waypoint`` with bounded speed and acceleration."""
+        delta = waypoint - self._cmd
+        dist = float(np.linalg.norm(delta))
+        if dist < 1e-5:
+            want = np.zeros(3)
+        else:
+            # Brake in time for the final goal (speed_dist), and creep in proportionally at the end.
+            speed = min(self.vmax, np.sqrt(2 * self.amax * 0.8 * max(speed_dist, 0.0)), 6.0 * max(speed_dist, dist))
+            want = delta / dist * min(speed, dist / _DT)
+        dv = want - self._vel
+        norm = float(np.linalg.norm(dv))
+        if norm > self.amax * _DT:
+            dv *= self.amax * _DT / norm
+        self._vel = self._vel + dv
+        self._cmd = self._cmd + self._vel * _DT

@@ -1,0 +1,349 @@
+"""The embedded MuJoCo world: physics, cameras, perturbation protocol and stage checks.
+
+The world knows nothing of recording or of who drives it: a 30 Hz ``step(action)`` takes a target
+``[x, y, z, gripper]`` (metres, opening 0..1), runs 20 physics substeps at 600 Hz, samples the joint
+state at 100 Hz (``joint_samples``), runs the static/dynamic protocol (which watches the robot's
+actual motion) and renders the cameras. Everything is deterministic given ``WorldConfig.seed``.
+
+Usage:
+    world = World(WorldConfig(task="pick_place", condition="dynamic", seed=3))
+    obs = world.reset()
+    while not world.done:
+        obs = world.step(policy(obs))
+    print(world.stages(), world.perturbations)
+    world.close()
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from eventvla.sim.protocol import Perturbation, make_protocol
+from eventvla.sim.scene import (
+    CONDITIONS,
+    CONTROL_HZ,
+    CUBE_HALF,
+    FINGER_TRAVEL,
+    INSTRUCTIONS,
+    JOINT_STATE_HZ,
+    LAYOUTS,
+    OBSTACLE_PARK,
+    PHYSICS_HZ,
+    PLATE_HALF_HEIGHT,
+    PLATE_RADIUS,
+    SUBSTEPS,
+    TASKS,
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    Layout,
+    sample_layout,
+    scene_xml,
+)
+
+CAMERAS = ("front", "wrist")
+JOINT_NAMES = ("x", "y", "z", "gripper")
+_SAMPLE_EVERY = PHYSICS_HZ // JOINT_STATE_HZ
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """One episode's world.
+
+    Attributes:
+        task: ``pick_place`` or ``moving_target``.
+        condition: ``static`` or ``dynamic`` (the perturbation protocol).
+        image_size: Square camera images (pixels).
+        seed: Seeds the layout and the protocol's draws.
+        layout: ``default`` or ``wide`` (wider ranges, mirrored half of the time; the base corpus).
+        time_limit_s: ``done`` turns true at this sim time at the latest.
+        settle_s: ``done`` turns true this long after every stage succeeded.
+        render: Render the cameras (off for physics-only rollouts and tests).
+    """
+
+    task: str = "pick_place"
+    condition: str = "static"
+    image_size: int = 128
+    seed: int = 0
+    layout: str = "default"
+    time_limit_s: float = 12.0
+    settle_s: float = 0.3
+    render: bool = True
+
+    def __post_init__(self):
+        for name, value, allowed in (("task", self.task, TASKS), ("condition", self.condition, CONDITIONS),
+                                     ("layout", self.layout, LAYOUTS)):
+            if value not in allowed:
+                raise ValueError(f"WorldConfig.{name}={value!r}: expected one of {allowed}")
+        if not 16 <= self.image_size <= 1024:
+            raise ValueError(f"WorldConfig.image_size={self.image_size}: expected 16..1024 pixels")
+
+
+@dataclass
+class Observation:
+    """What a policy sees at one control step.
+
+    Attributes:
+        images: camera name -> uint8 (H, W, 3) RGB (empty when rendering is off).
+        state: float32 (4,) ``[x, y, z, gripper]`` measured.
+        velocity: float32 (4,) time derivative of ``state``.
+        t: Sim time (s).
+        instruction: The task's language instruction.
+    """
+
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    velocity: np.ndarray
+    t: float
+    instruction: str
+
+
+@dataclass
+class _Latches:
+    pick: bool = False
+    avoid: bool = False
+    place: bool = False
+    obstacle_contact: bool = False
+    full_since: float | None = None
+    stage_times: dict[str, float] = field(default_factory=dict)
+
+
+class World:
+    """The sim world of one episode (call :meth:`reset` before stepping)."""
+
+    def __init__(self, cfg: WorldConfig):
+        import mujoco
+
+        self.cfg = cfg
+        self._mj = mujoco
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(cfg.image_size))
+        self.data = mujoco.MjData(self.model)
+        self._renderer = mujoco.Renderer(self.model, cfg.image_size, cfg.image_size) if cfg.render else None
+        name = self.model
+        self._qadr = [name.joint(j).qposadr[0] for j in ("x", "y", "z", "finger_left", "finger_right")]
+        self._vadr = [name.joint(j).dofadr[0] for j in ("x", "y", "z", "finger_left", "finger_right")]
+        cube_joint = name.joint("cube")
+        self._cube_q, self._cube_v = cube_joint.qposadr[0], cube_joint.dofadr[0]
+        self._plate_mocap = name.body("plate").mocapid[0]
+        self._obstacle_mocap = name.body("obstacle").mocapid[0]
+        geom = {g: name.geom(g).id for g in ("cube", "plate", "obstacle", "finger_left", "finger_right", "palm")}
+        self._g = geom
+        self._robot_geoms = np.array([geom["finger_left"], geom["finger_right"], geom["palm"]])
+        self.instruction = INSTRUCTIONS[cfg.task]
+        self.layout: Layout | None = None
+        self.perturbations: list[Perturbation] = []
+        self.joint_samples: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self.steps = 0
+
+    # ------------------------------------------------------------------ episode
+    def reset(self) -> Observation:
+        """Draws the layout from the seed, places everything and returns the first observation."""
+        mj, m, d = self._mj, self.model, self.data
+        rng = np.random.default_rng([self.cfg.seed, TASKS.index(self.cfg.task), CONDITIONS.index(self.cfg.condition)])
+        self.layout = layout = sample_layout(rng, self.cfg.task, self.cfg.condition, self.cfg.layout)
+        mj.mj_resetData(m, d)
+        hand = layout.hand_start
+        d.qpos[self._qadr[:3]] = hand
+        opening = CUBE_HALF / FINGER_TRAVEL if layout.holding else 1.0
+        d.qpos[self._qadr[3:]] = opening * FINGER_TRAVEL
+        cube = np.array([*layout.cube_xy, CUBE_HALF])
+        if layout.holding:
+            cube = hand.copy()
+        d.qpos[self._cube_q:self._cube_q + 7] = [*cube, 1, 0, 0, 0]
+        d.mocap_pos[self._plate_mocap] = [*layout.plate_xy, 0]
+        d.mocap_pos[self._obstacle_mocap] = [*layout.obstacle_xy, 0]
+        self._ctrl = np.array([*hand, 0.0 if layout.holding else FINGER_TRAVEL])
+        d.ctrl[:] = self._ctrl
+        mj.mj_forward(m, d)
+        # Let the fingers settle on a held cube before the clock starts.
+        for _ in range(SUBSTEPS if layout.holding else 0):
+            mj.mj_step(m, d)
+        d.time = 0.0
+        self._plate_motion: tuple[float, float, np.ndarray, np.ndarray] | None = None
+        self._latch = _Latches()
+        self.perturbations = []
+        self.steps = 0
+        self._substeps = 0
+        self._protocol = make_protocol(self.cfg.task, self.cfg.condition, rng, layout)
+        self._update_stages()
+        self.joint_samples = [(0.0, *self._joint_state())]
+        return self._observe()
+
+    def step(self, action: np.ndarray) -> Observation:
+        """Applies one 30 Hz control step of the target ``action`` = ``[x, y, z, gripper]``.
+
+        The target is clipped to the workspace and the gripper to 0..1.
+        """
+        mj, m, d = self._mj, self.model, self.data
+        action = np.asarray(action, dtype=np.float64).reshape(4)
+        target = np.clip(action[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
+        grip = float(np.clip(action[3], 0.0, 1.0)) * FINGER_TRAVEL
+        d.ctrl[:] = self._ctrl = np.array([*target, grip])
+        self.joint_samples = []
+        for _ in range(SUBSTEPS):
+            self._advance_plate()
+            mj.mj_step(m, d)
+            self._substeps += 1
+            if self._substeps % _SAMPLE_EVERY == 0:
+                self.joint_samples.append((self._substeps / PHYSICS_HZ, *self._joint_state()))
+            if d.ncon and self._touching_obstacle():
+                self._latch.obstacle_contact = True
+        self.steps += 1
+        self._update_stages()
+        self.perturbations.extend(self._protocol.update(self))
+        return self._observe()
+
+    @property
+    def t(self) -> float:
+        """Sim time (s) of the last control step."""
+        return self.steps / CONTROL_HZ
+
+    @property
+    def done(self) -> bool:
+        """Every stage succeeded ``settle_s`` ago, or the time limit is reached."""
+        since = self._latch.full_since
+        return self.t >= self.cfg.time_limit_s - 1e-9 or (since is not None and self.t - since >= self.cfg.settle_s - 1e-9)
+
+    def stages(self) -> dict[str, bool]:
+        """Stage checks so far (latched), computed from MuJoCo state and contacts.
+
+        ``pick``: the cube is held by both fingers and lifted; ``avoid``: it was carried into the
+        placement region without any contact of cube or gripper with the obstacle; ``place``: it rests
+        on the plate, released; ``full``: all three, and no obstacle contact during the episode.
+        """
+        la = self._latch
+        return {"pick": la.pick, "avoid": la.avoid, "place": la.place,
+                "full": la.pick and la.avoid and la.place and not la.obstacle_contact}
+
+    def stage_times(self) -> dict[str, float]:
+        """Sim time at which each stage first succeeded."""
+        return dict(self._latch.stage_times)
+
+    @property
+    def obstacle_contact(self) -> bool:
+        return self._latch.obstacle_contact
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self) -> World:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ scene queries
+    def hand_pos(self) -> np.ndarray:
+        return self.data.qpos[self._qadr[:3]].copy()
+
+    def hand_vel(self) -> np.ndarray:
+        return self.data.qvel[self._vadr[:3]].copy()
+
+    def cube_pos(self) -> np.ndarray:
+        return self.data.qpos[self._cube_q:self._cube_q + 3].copy()
+
+    def plate_pos(self) -> np.ndarray:
+        return self.data.mocap_pos[self._plate_mocap].copy()
+
+    def obstacle_pos(self) -> np.ndarray:
+        return self.data.mocap_pos[self._obstacle_mocap].copy()
+
+    def obstacle_active(self) -> bool:
+        return bool(np.linalg.norm(self.obstacle_pos()[:2] - OBSTACLE_PARK[:2]) > 1e-6)
+
+    def plate_moving(self) -> bool:
+        return self._plate_motion is not None
+
+    def scene_snapshot(self) -> dict[str, np.ndarray]:
+        """Positions a (scripted) operator perceives: cube, plate, obstacle (copies)."""
+        return {"cube": self.cube_pos(), "plate": self.plate_pos(), "obstacle": self.obstacle_pos()}
+
+    def grasped(self) -> bool:
+        """Both fingers touch the cube."""
+        pairs = self._contact_pairs()
+        cube = self._g["cube"]
+        return all(((cube, f) in pairs or (f, cube) in pairs) for f in (self._g["finger_left"], self._g["finger_right"]))
+
+    def in_place_region(self) -> bool:
+        """The cube is above the plate (xy within the plate's radius plus 2 cm)."""
+        return bool(np.linalg.norm(self.cube_pos()[:2] - self.plate_pos()[:2]) < PLATE_RADIUS + 0.02)
+
+    # -------------------------------------------------- protocol actuation hooks
+    def move_obstacle(self, xy: np.ndarray) -> None:
+        """Puts the operator's hand at ``xy`` (it appears there at once)."""
+        self.data.mocap_pos[self._obstacle_mocap] = [xy[0], xy[1], 0.0]
+
+    def move_plate(self, xy: np.ndarray, duration_s: float) -> None:
+        """Slides the plate to ``xy`` over ``duration_s`` (smoothstep in time)."""
+        start = self._substeps / PHYSICS_HZ
+        self._plate_motion = (start, max(duration_s, 1e-3), self.plate_pos()[:2], np.asarray(xy, float))
+
+    # ------------------------------------------------------------------ internals
+    def _advance_plate(self) -> None:
+        if self._plate_motion is None:
+            return
+        start, duration, src, dst = self._plate_motion
+        u = min(((self._substeps + 1) / PHYSICS_HZ - start) / duration, 1.0)
+        s = u * u * (3 - 2 * u)
+        self.data.mocap_pos[self._plate_mocap, :2] = src + s * (dst - src)
+        if u >= 1.0:
+            self._plate_motion = None
+
+    def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        q, v = self.data.qpos[self._qadr], self.data.qvel[self._vadr]
+        pos = np.array([q[0], q[1], q[2], (q[3] + q[4]) / (2 * FINGER_TRAVEL)], dtype=np.float32)
+        vel = np.array([v[0], v[1], v[2], (v[3] + v[4]) / (2 * FINGER_TRAVEL)], dtype=np.float32)
+        return pos, vel
+
+    def _contact_pairs(self) -> set[tuple[int, int]]:
+        n = self.data.ncon
+        return {(int(a), int(b)) for a, b in self.data.contact.geom[:n]} if n else set()
+
+    def _touching_obstacle(self) -> bool:
+        geoms = self.data.contact.geom[:self.data.ncon]
+        obstacle = self._g["obstacle"]
+        hit = (geoms == obstacle).any(axis=1)
+        if not hit.any():
+            return False
+        others = geoms[hit].ravel()
+        return bool(np.isin(others, [*self._robot_geoms, self._g["cube"]]).any())
+
+    def _update_stages(self) -> None:
+        la, t = self._latch, self.t
+        cube = self.cube_pos()
+        grasped = self.grasped()
+        rest_z = CUBE_HALF if self.cfg.task == "pick_place" else 0.0
+        lifted = cube[2] > rest_z + 0.03 if self.cfg.task == "pick_place" else cube[2] > 2 * PLATE_HALF_HEIGHT + CUBE_HALF + 0.02
+        if not la.pick and grasped and lifted:
+            la.pick = True
+            la.stage_times["pick"] = t
+        if la.pick and not la.avoid and grasped and self.in_place_region() and not la.obstacle_contact:
+            la.avoid = True
+            la.stage_times["avoid"] = t
+        if not la.place and not grasped and self._resting_on_plate(cube):
+            la.place = True
+            la.stage_times["place"] = t
+        if la.full_since is None and all(self.stages().values()):
+            la.full_since = t
+            la.stage_times["full"] = t
+
+    def _resting_on_plate(self, cube: np.ndarray) -> bool:
+        pairs = self._contact_pairs()
+        cube_g, plate_g = self._g["cube"], self._g["plate"]
+        on_plate = (cube_g, plate_g) in pairs or (plate_g, cube_g) in pairs
+        centred = np.linalg.norm(cube[:2] - self.plate_pos()[:2]) < PLATE_RADIUS
+        low = cube[2] < 2 * PLATE_HALF_HEIGHT + CUBE_HALF + 0.008
+        slow = np.linalg.norm(self.data.qvel[self._cube_v:self._cube_v + 3]) < 0.05
+        return bool(on_plate and centred and low and slow)
+
+    def _observe(self) -> Observation:
+        state, vel = self._joint_state()
+        images = {}
+        if self._renderer is not None:
+            for cam in CAMERAS:
+                self._renderer.update_scene(self.data, camera=cam)
+                images[cam] = self._renderer.render().copy()
+        return Observation(images, state, vel, self.t, self.instruction)
