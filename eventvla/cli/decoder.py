@@ -1,0 +1,98 @@
+"""``eventvla train-decoder`` and ``eventvla calibrate``: the event estimator's decoder and its
+per-task P90 thresholds.
+
+Usage:
+    eventvla train-decoder --events runs/x/events --output runs/x/decoder steps=2000
+    eventvla calibrate --decoder runs/x/decoder --output runs/x/calibration --thresholds runs/x/thresholds.json
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from eventvla.cli.common import Overrides, PrintConfig, UserError, execute, register_schema
+
+
+def _quote(value: str) -> str:
+    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def _guarded(run):
+    """Turns the stages' input errors into UserError (reported without a traceback)."""
+
+    def call(cfg):
+        from eventvla.events.decoder import DecoderError
+        from eventvla.events.shards import EventStoreError
+
+        try:
+            return run(cfg)
+        except (DecoderError, EventStoreError, FileNotFoundError, FileExistsError) as err:
+            raise UserError(str(err)) from err
+
+    return call
+
+
+def register(app: typer.Typer) -> None:
+    register_schema("train_decoder", "eventvla.events.train:TrainDecoderConfig", argv=("train-decoder",))
+    register_schema("calibrate", "eventvla.events.calibrate:CalibrateConfig", argv=("calibrate",))
+
+    @app.command("train-decoder")
+    def train_decoder(
+        events: Annotated[str | None, typer.Option("--events", "-e", help="Events directory (build-events).")] = None,
+        output: Annotated[str | None, typer.Option("--output", "-o", help="Decoder output directory.")] = None,
+        print_config: PrintConfig = False,
+        overrides: Overrides = None,
+    ) -> None:
+        """Train the event decoder D(z_anchor, z_now) -> event score on the event shards.
+
+        Streams the pairs and looks features up by index, splits episodes into train/validation
+        (seeded, per task and condition), fits Huber on log1p(score / scale), and reports validation
+        regression error, Spearman correlation and event-vs-static AUROC (metrics.jsonl). Resumable:
+        rerun with the same output to continue from checkpoints/last.pt.
+        """
+        from eventvla.events.train import TrainDecoderConfig
+        from eventvla.events.train import train_decoder as run
+
+        def report(cfg):
+            m = run(cfg)
+            typer.echo(f"{cfg.output_dir}: step {m.get('step')}, val spearman {m.get('spearman', float('nan')):.3f}, "
+                       f"event-vs-static AUROC {m.get('auroc_event_vs_static', float('nan')):.3f}")
+
+        extra = [f"events_dir={_quote(events)}"] if events else []
+        extra += [f"output_dir={_quote(output)}"] if output else []
+        execute("train_decoder", TrainDecoderConfig, _guarded(report), overrides, print_config, extra=extra)
+
+    @app.command("calibrate")
+    def calibrate(
+        decoder: Annotated[str | None, typer.Option("--decoder", "-d", help="Decoder directory (train-decoder).")] = None,
+        output: Annotated[str | None, typer.Option("--output", "-o", help="Report directory (figures, tables).")] = None,
+        thresholds: Annotated[str | None, typer.Option("--thresholds", "-t", help="thresholds.json to write.")] = None,
+        print_config: PrintConfig = False,
+        overrides: Overrides = None,
+    ) -> None:
+        """Per-task P90 thresholds of the decoder on static held-out episodes (thresholds.json).
+
+        Also simulates the runtime's two-consecutive rule on held-out episodes (false triggers per
+        minute on static ones, detection delay after each perturbation on dynamic ones) and draws the
+        static-vs-dynamic score distributions with the threshold (PNG + CSV/Markdown tables).
+        """
+        from eventvla.events.calibrate import CalibrateConfig
+        from eventvla.events.calibrate import calibrate as run
+
+        def report(cfg):
+            doc = run(cfg)
+            for task, entry in doc["tasks"].items():
+                sim = doc["trigger_simulation"][task]
+                typer.echo(f"{task}: threshold {entry['threshold']:.4g} ({entry['n_static_pairs']} static pairs, "
+                           f"{entry['source']}); false triggers/min {sim['false_triggers_per_minute']}, "
+                           f"median trigger delay {sim['trigger_delay_s_median']} s")
+            for warning in doc["warnings"]:
+                typer.secho(f"warning: {warning}", fg="yellow", err=True)
+            typer.echo(f"wrote {cfg.thresholds_path} and {cfg.output_dir}/")
+
+        extra = [f"decoder_dir={_quote(decoder)}"] if decoder else []
+        extra += [f"output_dir={_quote(output)}"] if output else []
+        extra += [f"thresholds_path={_quote(thresholds)}"] if thresholds else []
+        execute("calibrate", CalibrateConfig, _guarded(report), overrides, print_config, extra=extra)

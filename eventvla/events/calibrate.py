@@ -1,0 +1,430 @@
+"""``eventvla calibrate``: per-task P90 thresholds of the event decoder, what the two-consecutive
+rule does with them, and the Fig. 3-style score distributions.
+
+Threshold: per task, the ``percentile``-th percentile (numpy's ``linear`` method) of the decoder's
+scores over every pair of the task's static episodes held out from decoder training (the
+``split.json`` of ``train-decoder``); when a task has no held-out static episode, all its static
+episodes are used and a warning is recorded in ``thresholds.json``. A task without any static
+episode is an error.
+
+Runtime simulation (:func:`simulate_episode`, one held-out episode at a time, decoder scores from
+stored features, no policy): an inference is anchored at frame 0; its chunk arrives ``d`` steps
+later, and the estimator then scores (anchor, frame anchor + k) for k = d + e, d + 2e, ... <= H - d
+(e = ``estimator_every``, 2 = 15 Hz at 30 Hz; estimation never overlaps inference). The
+:class:`~eventvla.events.trigger.EventTrigger` rule fires on ``consecutive`` exceedances: the
+firing frame becomes the next anchor. Without an event the next anchor is ``anchor + H - d`` (the
+largest stall-free gap). Reported: false triggers per minute on static episodes and, per
+perturbation frame p of a dynamic episode, the delay to the first trigger after p (and to the first
+new inference of any kind, which is when the policy sees the change).
+
+Usage:
+    eventvla calibrate decoder_dir=runs/sim/decoder thresholds_path=runs/sim/thresholds.json
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eventvla.events.decoder import DecoderError
+from eventvla.events.trigger import EventTrigger
+
+log = logging.getLogger(__name__)
+
+PERCENTILE_METHOD = "linear"
+
+
+class CalibrationError(DecoderError):
+    """Calibration cannot be done from these inputs (the message says which task and file)."""
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    """``eventvla calibrate``.
+
+    Attributes:
+        decoder_dir: Output of ``eventvla train-decoder``.
+        events_dir: Event shards; empty = the directory recorded in the decoder's metadata.
+        output_dir: Figures, tables and the trigger simulation.
+        thresholds_path: Where ``thresholds.json`` is written (also copied into ``output_dir``).
+        percentile: Percentile of the static scores used as the threshold.
+        consecutive: Consecutive exceedances that declare an event.
+        held_out_only: Use the decoder's validation episodes where possible (else every episode).
+        estimator_every: Control steps between estimator evaluations (2 = 15 Hz at 30 Hz).
+        chunk_size: H; 0 = from the events manifest.
+        delay_steps: d (inference latency in control steps); 0 = from the events manifest.
+        fps: Control / camera rate used when the events manifest records none.
+        anchor_stride: Score the pairs of every n-th anchor (1 = all pairs; larger is faster).
+        batch_size: Pairs per decoder forward pass.
+        hist_bins: Histogram bins of the score-distribution figures.
+        threads: torch CPU threads.
+        overwrite: Replace an existing ``output_dir``.
+    """
+
+    decoder_dir: str = "runs/sim/decoder"
+    events_dir: str = ""
+    output_dir: str = "runs/sim/calibration"
+    thresholds_path: str = "runs/sim/thresholds.json"
+    percentile: float = 90.0
+    consecutive: int = 2
+    held_out_only: bool = True
+    estimator_every: int = 2
+    chunk_size: int = 0
+    delay_steps: int = 0
+    fps: float = 30.0
+    anchor_stride: int = 1
+    batch_size: int = 512
+    hist_bins: int = 40
+    threads: int = 2
+    overwrite: bool = False
+
+
+@dataclass
+class SimulatedEpisode:
+    """What the simulated runtime did on one episode (frames are 0-based indices)."""
+
+    anchors: list[int] = field(default_factory=list)
+    triggers: list[int] = field(default_factory=list)
+    evaluations: int = 0
+
+
+# ------------------------------------------------------------------------------------ pure logic
+def percentile_threshold(scores: np.ndarray, percentile: float = 90.0) -> float:
+    """The ``percentile``-th percentile of ``scores`` (numpy ``linear`` interpolation).
+
+    Raises:
+        CalibrationError: no scores, or a percentile outside [0, 100].
+    """
+    scores = np.asarray(scores, dtype=np.float64).ravel()
+    if not 0.0 <= percentile <= 100.0:
+        raise CalibrationError(f"percentile = {percentile}: expected 0..100")
+    if len(scores) == 0:
+        raise CalibrationError("no static scores to take a percentile of")
+    return float(np.percentile(scores, percentile, method=PERCENTILE_METHOD))
+
+
+def static_episodes_for(episodes: list[dict], task: str, held_out: set[int] | None) -> tuple[list[int], str, str | None]:
+    """The static episodes a task's threshold is computed on.
+
+    Returns:
+        ``(episode indices, source, warning)``: source ``validation`` (held-out episodes) or
+        ``all_static`` (fallback, with a warning saying why).
+
+    Raises:
+        CalibrationError: the task has no static episode at all.
+    """
+    static = sorted(int(e["episode_index"]) for e in episodes if e["task"] == task and e["condition"] == "static")
+    if not static:
+        raise CalibrationError(
+            f"task {task!r} has no static episodes in the event shards (episodes.parquet): its threshold is the "
+            "percentile of the decoder's scores on static demonstrations; record static demonstrations of it "
+            "and rebuild the events")
+    if held_out is None:
+        return static, "all_static", None
+    val = [e for e in static if e in held_out]
+    if val:
+        return val, "validation", None
+    return static, "all_static", (f"task {task!r}: no static episode was held out from decoder training; the "
+                                  f"threshold uses all {len(static)} static episodes (training episodes included, "
+                                  "so it is likely optimistic)")
+
+
+def evaluation_offsets(chunk_size: int, delay_steps: int, estimator_every: int) -> list[int]:
+    """Steps after an anchor at which the estimator runs: d + e, d + 2e, ... <= H - d."""
+    if estimator_every < 1 or chunk_size - 2 * delay_steps < 1:
+        raise CalibrationError(f"estimator_every={estimator_every}, H={chunk_size}, d={delay_steps}: "
+                               "expected estimator_every >= 1 and H - d > d")
+    return list(range(delay_steps + estimator_every, chunk_size - delay_steps + 1, estimator_every))
+
+
+def simulate_episode(score_fn: Callable[[int, np.ndarray], np.ndarray], num_frames: int, threshold: float,
+                     chunk_size: int, delay_steps: int, estimator_every: int = 2,
+                     consecutive: int = 2) -> SimulatedEpisode:
+    """Replays the event-triggered schedule on one episode with precomputed-frame scores.
+
+    Args:
+        score_fn: ``score_fn(anchor_frame, current_frames) -> scores`` (decoder scores).
+        num_frames: Frames of the episode.
+        threshold: The task's threshold.
+        chunk_size: H.
+        delay_steps: d.
+        estimator_every: Steps between evaluations.
+        consecutive: Exceedances needed to fire.
+
+    Returns:
+        The anchors (inference observations), the trigger frames and the number of evaluations.
+    """
+    offsets = np.asarray(evaluation_offsets(chunk_size, delay_steps, estimator_every))
+    trigger = EventTrigger(threshold, consecutive)
+    sim, anchor = SimulatedEpisode(), 0
+    while anchor < num_frames - 1:
+        sim.anchors.append(anchor)
+        frames = anchor + offsets[anchor + offsets < num_frames]
+        if len(frames) == 0:
+            break
+        trigger.reset()
+        fired = None
+        for frame, score in zip(frames, score_fn(anchor, frames), strict=True):
+            sim.evaluations += 1
+            if trigger.update(float(score)):
+                fired = int(frame)
+                break
+        if fired is not None:
+            sim.triggers.append(fired)
+            anchor = fired
+        else:
+            anchor += chunk_size - delay_steps
+    return sim
+
+
+def perturbation_delays(sim: SimulatedEpisode, perturbations: list[int], num_frames: int) -> list[dict]:
+    """Per perturbation frame p: frames to the first trigger >= p and to the first new anchor >= p,
+    both before the next perturbation (None = none before it / the end)."""
+    out = []
+    bounds = [*sorted(perturbations), num_frames]
+    for p, nxt in zip(bounds[:-1], bounds[1:], strict=True):
+        trig = next((t for t in sim.triggers if p <= t < nxt), None)
+        anchor = next((a for a in sim.anchors if p <= a < nxt), None)
+        out.append({"perturbation_frame": int(p), "trigger_delay_frames": None if trig is None else trig - p,
+                    "reanchor_delay_frames": None if anchor is None else anchor - p})
+    return out
+
+
+# ------------------------------------------------------------------------------------ stage
+def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
+    """Writes ``thresholds.json`` and the calibration report; returns the thresholds document.
+
+    Raises:
+        CalibrationError: a task without static episodes, a decoder without a split, bad settings.
+    """
+    import datetime
+
+    import torch
+
+    from eventvla.config import save_resolved, to_yaml
+    from eventvla.events.decoder import WEIGHTS_FILE, load_decoder
+    from eventvla.events.shards import EventStore
+    from eventvla.events.train import load_pairs, predict_pairs
+    from eventvla.io import atomic_dir, atomic_write_json, is_done
+    from eventvla.provenance import git_commit, sha256_file, versions
+
+    out = Path(cfg.output_dir)
+    if is_done(out) and not cfg.overwrite:
+        saved = out / "config.yaml"
+        if saved.is_file() and saved.read_text() == to_yaml(cfg) and Path(cfg.thresholds_path).is_file():
+            log.info("%s: already complete, skipping", out)
+            return json.loads(Path(cfg.thresholds_path).read_text())
+        raise CalibrationError(f"{out}: holds a calibration with another config; pass overwrite=true")
+    if cfg.consecutive < 1:
+        raise CalibrationError(f"consecutive = {cfg.consecutive}: expected >= 1")
+    torch.set_num_threads(cfg.threads)
+    model, dcfg, meta = load_decoder(cfg.decoder_dir)
+    events_dir = cfg.events_dir or meta.get("events_dir", "")
+    if not events_dir:
+        raise CalibrationError(f"{cfg.decoder_dir}: no events_dir in its metadata; set events_dir=")
+    store = EventStore(events_dir)
+    fps = float(store.manifest.get("fps", cfg.fps))
+    H = cfg.chunk_size or int(store.manifest.get("chunk_size") or 0)
+    d = cfg.delay_steps or int(store.manifest.get("delay_steps") or 0)
+    if H <= 0 or d <= 0:
+        raise CalibrationError(f"{events_dir}/manifest.json records no chunk_size/delay_steps; set chunk_size= "
+                               "and delay_steps=")
+    held_out = set(meta["split"]["val"]) if cfg.held_out_only and "split" in meta else None
+    warnings: list[str] = []
+    if cfg.held_out_only and held_out is None:
+        warnings.append(f"{cfg.decoder_dir}: no train/validation split in the decoder metadata; using all episodes")
+
+    def score(episodes: list[int]) -> dict[str, np.ndarray]:
+        pairs = load_pairs(store, episodes, cfg.anchor_stride)
+        pairs["pred"] = predict_pairs(model, store, pairs["episode_index"], pairs["anchor_frame"],
+                                      pairs["current_frame"], cfg.batch_size)
+        return pairs
+
+    tasks = sorted({e["task"] for e in store.episodes})
+    by_index = {int(e["episode_index"]): e for e in store.episodes}
+    entries, distributions, sims = {}, {}, {}
+    for task in tasks:
+        static_eps, source, warning = static_episodes_for(store.episodes, task, held_out)
+        if warning:
+            warnings.append(warning)
+            log.warning(warning)
+        static = score(static_eps)
+        threshold = percentile_threshold(static["pred"], cfg.percentile)
+        dyn_all = sorted(i for i, e in by_index.items() if e["task"] == task and e["condition"] == "dynamic")
+        dyn_eps = [i for i in dyn_all if held_out is None or i in held_out] or dyn_all
+        dynamic = score(dyn_eps)
+        entries[task] = {"threshold": threshold, "n_static_pairs": int(len(static["pred"])),
+                         "n_static_episodes": len(static_eps), "static_episodes": static_eps, "source": source,
+                         "warning": warning,
+                         "label_threshold": percentile_threshold(static["score"], cfg.percentile),
+                         "anchor_stride": cfg.anchor_stride}
+        distributions[task] = {"static": static, "dynamic": dynamic}
+        sims[task] = _simulate_task(model, store, static_eps, dyn_eps, by_index, threshold, H, d, fps, cfg)
+
+    decoder_dir = Path(cfg.decoder_dir)
+    doc = {"percentile": cfg.percentile, "percentile_method": PERCENTILE_METHOD, "consecutive": cfg.consecutive,
+           "score_units": "Algorithm 1 event score (prefix MSE, policy-normalised action space)",
+           "estimator_every_steps": cfg.estimator_every, "chunk_size": H, "delay_steps": d, "fps": fps,
+           "tasks": entries, "warnings": warnings,
+           "trigger_simulation": {t: s["summary"] for t, s in sims.items()},
+           "decoder": {"dir": str(decoder_dir.resolve()), "weights_sha256": sha256_file(decoder_dir / WEIGHTS_FILE),
+                       "steps": meta.get("steps"), "score_scale": dcfg.score_scale},
+           "events": {"dir": str(Path(events_dir).resolve()),
+                      "manifest_sha256": sha256_file(Path(events_dir) / "manifest.json")},
+           "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+           "versions": versions(), "git": git_commit()}
+    with atomic_dir(out, overwrite=True) as tmp:
+        write_report(tmp, distributions, entries, sims, cfg.percentile, cfg.hist_bins)
+        atomic_write_json(tmp / "trigger_simulation.json", sims)
+        atomic_write_json(tmp / "thresholds.json", doc)
+        save_resolved(cfg, tmp)
+        atomic_write_json(tmp / "_SUCCESS", {"tasks": tasks})
+    atomic_write_json(cfg.thresholds_path, doc)
+    return doc
+
+
+def _simulate_task(model, store, static_eps: list[int], dyn_eps: list[int], by_index: dict[int, dict],
+                   threshold: float, H: int, d: int, fps: float, cfg: CalibrateConfig) -> dict[str, Any]:
+    """Runs :func:`simulate_episode` on a task's held-out episodes and summarises it."""
+    import torch
+
+    from eventvla.events.train import gather_features
+
+    def run(ep: int) -> SimulatedEpisode:
+        n = int(by_index[ep]["num_frames"])
+
+        def score_fn(anchor: int, frames: np.ndarray) -> np.ndarray:
+            eps = np.full(len(frames), ep)
+            with torch.no_grad():
+                return model(gather_features(store, eps, np.full(len(frames), anchor)),
+                             gather_features(store, eps, frames)).numpy()
+
+        return simulate_episode(score_fn, n, threshold, H, d, cfg.estimator_every, cfg.consecutive)
+
+    episodes, static_triggers, static_minutes, delays = [], 0, 0.0, []
+    for ep in [*static_eps, *dyn_eps]:
+        info, sim = by_index[ep], run(ep)
+        minutes = info["num_frames"] / fps / 60.0
+        row = {"episode_index": ep, "condition": info["condition"], "num_frames": int(info["num_frames"]),
+               "anchors": sim.anchors, "triggers": sim.triggers, "evaluations": sim.evaluations,
+               "triggers_per_minute": len(sim.triggers) / minutes}
+        if info["condition"] == "static":
+            static_triggers += len(sim.triggers)
+            static_minutes += minutes
+        else:
+            row["perturbations"] = perturbation_delays(sim, list(info["perturbation_frames"] or []),
+                                                       int(info["num_frames"]))
+            delays += row["perturbations"]
+        episodes.append(row)
+    trig = [x["trigger_delay_frames"] for x in delays if x["trigger_delay_frames"] is not None]
+    re = [x["reanchor_delay_frames"] for x in delays if x["reanchor_delay_frames"] is not None]
+    summary = {
+        "static_episodes": len(static_eps), "static_minutes": static_minutes,
+        "false_triggers": static_triggers,
+        "false_triggers_per_minute": static_triggers / static_minutes if static_minutes else None,
+        "dynamic_episodes": len(dyn_eps), "perturbations": len(delays), "detected": len(trig),
+        "detection_rate": len(trig) / len(delays) if delays else None,
+        "trigger_delay_s_median": float(np.median(trig)) / fps if trig else None,
+        "trigger_delay_s_mean": float(np.mean(trig)) / fps if trig else None,
+        "reanchor_delay_s_median": float(np.median(re)) / fps if re else None,
+        "reanchor_delay_s_mean": float(np.mean(re)) / fps if re else None,
+    }
+    return {"summary": summary, "episodes": episodes}
+
+
+# ------------------------------------------------------------------------------------ report
+SUMMARY_QUANTILES = (10, 50, 90, 99)
+
+
+def summary_rows(distributions: dict[str, dict[str, dict[str, np.ndarray]]], entries: dict[str, dict]) -> list[dict]:
+    """One row per (task, condition, score kind): counts, quantiles, mean, fraction above the threshold."""
+    rows = []
+    for task, by_cond in distributions.items():
+        for cond, pairs in by_cond.items():
+            for kind, column, thr in (("decoder", "pred", entries[task]["threshold"]),
+                                      ("label", "score", entries[task]["label_threshold"])):
+                x = np.asarray(pairs[column], dtype=np.float64)
+                row = {"task": task, "condition": cond, "score": kind, "n_pairs": len(x),
+                       "n_episodes": len(set(pairs["episode_index"].tolist())), "threshold": thr}
+                for q in SUMMARY_QUANTILES:
+                    row[f"p{q}"] = float(np.percentile(x, q)) if len(x) else float("nan")
+                row["mean"] = float(x.mean()) if len(x) else float("nan")
+                row["frac_above_threshold"] = float((x > thr).mean()) if len(x) else float("nan")
+                rows.append(row)
+    return rows
+
+
+def write_report(out_dir: Path, distributions: dict, entries: dict, sims: dict, percentile: float,
+                 bins: int) -> None:
+    """Fig. 3-style PNGs (one per task), ``score_summary.{csv,md}`` and ``score_histogram.csv``."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from eventvla.io import atomic_write_text
+
+    rows = summary_rows(distributions, entries)
+    with open(out_dir / "score_summary.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    hist_rows = []
+    for task, by_cond in distributions.items():
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        for ax, (kind, column, thr) in zip(axes, (("decoder score", "pred", entries[task]["threshold"]),
+                                                  ("Algorithm 1 label", "score", entries[task]["label_threshold"])),
+                                           strict=True):
+            # Scores span decades, so the histogram is over log10(score).
+            logs = {c: np.log10(np.clip(np.asarray(p[column], dtype=np.float64), 1e-12, None))
+                    for c, p in by_cond.items() if len(p[column])}
+            if not logs:
+                continue
+            edges = np.histogram_bin_edges(np.concatenate(list(logs.values())), bins=bins)
+            for cond, x in logs.items():
+                counts, _ = np.histogram(x, bins=edges)
+                ax.hist(x, bins=edges, density=True, alpha=0.55, label=f"{cond} ({len(x)} pairs)")
+                hist_rows += [{"task": task, "score": column, "condition": cond, "log10_lo": float(lo),
+                               "log10_hi": float(hi), "count": int(c)}
+                              for lo, hi, c in zip(edges[:-1], edges[1:], counts, strict=True)]
+            ax.axvline(np.log10(max(thr, 1e-12)), color="k", linestyle="--", label=f"P{percentile:g} static")
+            ax.set_xlabel(f"log10 {kind}")
+            ax.set_ylabel("density")
+            ax.legend(fontsize=8)
+        fig.suptitle(f"{task}: event scores, static vs dynamic (held-out episodes)")
+        fig.tight_layout()
+        fig.savefig(out_dir / f"scores_{task}.png", dpi=120)
+        plt.close(fig)
+    with open(out_dir / "score_histogram.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["task", "score", "condition", "log10_lo", "log10_hi", "count"])
+        writer.writeheader()
+        writer.writerows(hist_rows)
+    atomic_write_text(out_dir / "score_summary.md", _markdown(rows, entries, sims, percentile))
+
+
+def _markdown(rows: list[dict], entries: dict, sims: dict, percentile: float) -> str:
+    def fmt(v) -> str:
+        return f"{v:.4g}" if isinstance(v, float) else ("-" if v is None else str(v))
+
+    lines = [f"# Event-score calibration (P{percentile:g} of static held-out scores)", "",
+             "| task | threshold | static pairs | static episodes | source |", "|---|---|---|---|---|"]
+    lines += [f"| {t} | {fmt(e['threshold'])} | {e['n_static_pairs']} | {e['n_static_episodes']} | {e['source']} |"
+              for t, e in entries.items()]
+    cols = ["task", "condition", "score", "n_pairs", "n_episodes", *[f"p{q}" for q in SUMMARY_QUANTILES], "mean",
+            "frac_above_threshold"]
+    lines += ["", "## Score distributions", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    keys = ["false_triggers_per_minute", "false_triggers", "static_minutes", "perturbations", "detected",
+            "detection_rate", "trigger_delay_s_median", "reanchor_delay_s_median"]
+    lines += ["", "## Two-consecutive rule, simulated runtime (held-out episodes)", "",
+              "| task | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
+    lines += [f"| {t} | " + " | ".join(fmt(s["summary"][k]) for k in keys) + " |" for t, s in sims.items()]
+    return "\n".join(lines) + "\n"

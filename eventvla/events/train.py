@@ -1,0 +1,413 @@
+"""``eventvla train-decoder``: fit the event decoder on the event shards (data/README.md section 3).
+
+Pairs are streamed from :class:`~eventvla.events.shards.EventStore` as index rows and each batch's
+features are looked up by (episode, frame) (never materialised per pair). Episodes are split into
+train / validation per (task, condition), seeded. The loss is Huber (or MSE) on
+``log1p(score / score_scale)``: Algorithm 1 scores are heavy-tailed (static pairs near zero,
+post-perturbation pairs orders of magnitude larger), the log compresses the tail so a few large
+pairs do not dominate, it is monotone so ranks (what the P90 threshold and AUROC use) are kept,
+and Huber bounds what mislabelled outliers can pull. ``score_scale`` defaults to the median
+training label, so typical static scores sit in the linear part of log1p.
+
+Outputs (``output_dir``): ``decoder.safetensors`` + ``decoder.json`` (load with
+:func:`~eventvla.events.decoder.load_decoder`), ``metrics.jsonl`` (one line per evaluation),
+``metrics.json`` (final), ``split.json``, ``config.yaml``, ``checkpoints/last.pt`` (resume) and
+``_SUCCESS``.
+
+Usage:
+    eventvla train-decoder events_dir=runs/sim/events output_dir=runs/sim/decoder steps=2000
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eventvla.events.decoder import DecoderConfig, DecoderError
+from eventvla.events.metrics import auroc, spearman
+
+log = logging.getLogger(__name__)
+
+#: Fields that may change between a run and its resume (they do not change what is learned so far).
+RESUMABLE_FIELDS = ("steps", "eval_every", "checkpoint_every", "threads", "resume", "overwrite", "progress")
+
+
+@dataclass(frozen=True)
+class TrainDecoderConfig:
+    """``eventvla train-decoder``.
+
+    Attributes:
+        events_dir: Output of ``eventvla build-events``.
+        output_dir: Where the decoder, metrics and checkpoints go.
+        seed: Seeds the split, the initialisation and the pair order.
+        val_fraction: Fraction of each (task, condition)'s episodes held out for validation
+            (at least one when the group has two or more episodes).
+        decoder: Architecture (shape fields and ``score_scale`` 0 = from the data).
+        loss: ``huber`` or ``mse``, on ``log1p(score / score_scale)``.
+        huber_delta: Huber transition point (log1p units).
+        steps: Optimiser steps.
+        batch_size: Pairs per step.
+        lr: AdamW peak learning rate (linear warm-up, cosine decay to 10%).
+        weight_decay: AdamW weight decay.
+        warmup_steps: Linear warm-up steps.
+        grad_clip: Gradient-norm clip (0 = off).
+        shuffle_episodes: Episodes whose pairs are shuffled together (locality for the feature cache).
+        eval_every: Validation every this many steps (and at the end).
+        checkpoint_every: Resumable checkpoint every this many steps (and at the end).
+        val_anchor_stride: Validation keeps pairs whose anchor frame is a multiple of this (speed).
+        eval_batch_size: Pairs per forward pass in validation.
+        reaction_delay_s: Teleoperator reaction delay; event positives are pairs with
+            anchor <= p and current >= p + round(reaction_delay_s * fps) for a perturbation frame p.
+        fps: Frame rate used when the events manifest records none.
+        threads: torch CPU threads.
+        resume: Continue from ``checkpoints/last.pt`` when present.
+        overwrite: Start over even when ``output_dir`` holds a finished or partial run.
+        progress: Show a tqdm progress bar.
+    """
+
+    events_dir: str = "runs/sim/events"
+    output_dir: str = "runs/sim/decoder"
+    seed: int = 0
+    val_fraction: float = 0.2
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    loss: str = "huber"
+    huber_delta: float = 1.0
+    steps: int = 2000
+    batch_size: int = 128
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    shuffle_episodes: int = 8
+    eval_every: int = 500
+    checkpoint_every: int = 500
+    val_anchor_stride: int = 3
+    eval_batch_size: int = 512
+    reaction_delay_s: float = 0.3
+    fps: float = 30.0
+    threads: int = 2
+    resume: bool = True
+    overwrite: bool = False
+    progress: bool = True
+
+
+# ------------------------------------------------------------------------------------------ data
+def split_episodes(episodes: list[dict], val_fraction: float, seed: int) -> dict[str, list[int]]:
+    """Episode-level train/validation split, stratified by (task, condition), seeded.
+
+    Returns:
+        ``{"train": [...], "val": [...]}`` sorted episode indices.
+    """
+    if not 0.0 <= val_fraction < 1.0:
+        raise DecoderError(f"val_fraction = {val_fraction}: expected 0 <= val_fraction < 1")
+    groups: dict[tuple[str, str], list[int]] = {}
+    for e in episodes:
+        groups.setdefault((e["task"], e["condition"]), []).append(int(e["episode_index"]))
+    train, val = [], []
+    for key in sorted(groups):
+        eps = sorted(groups[key])
+        rng = np.random.default_rng([seed, *[ord(c) for c in "/".join(key)]])
+        eps = [eps[i] for i in rng.permutation(len(eps))]
+        n_val = 0 if len(eps) < 2 or val_fraction == 0 else max(1, round(val_fraction * len(eps)))
+        val += eps[:n_val]
+        train += eps[n_val:]
+    return {"train": sorted(train), "val": sorted(val)}
+
+
+def load_pairs(store, episodes: list[int], anchor_stride: int = 1) -> dict[str, np.ndarray]:
+    """The index columns of the pairs of ``episodes`` (no features), optionally every n-th anchor.
+
+    Returns:
+        Columns ``episode_index, anchor_frame, current_frame, k, score`` (numpy) and ``task``,
+        ``condition`` (object arrays).
+    """
+    names = ("episode_index", "anchor_frame", "current_frame", "k", "score", "task", "condition")
+    cols: dict[str, list] = {n: [] for n in names}
+    if episodes:
+        for batch in store.iter_pairs(episodes=episodes):
+            anchor = batch.column("anchor_frame").to_numpy()
+            keep = anchor % anchor_stride == 0 if anchor_stride > 1 else slice(None)
+            for n in names:
+                values = batch.column(n)
+                cols[n].append(np.asarray(values.to_pylist() if n in ("task", "condition")
+                                          else values.to_numpy(), dtype=object if n in ("task", "condition")
+                                          else None)[keep])
+    return {n: np.concatenate(v) if v else np.zeros(0, dtype=object if n in ("task", "condition")
+                                                     else np.float32) for n, v in cols.items()}
+
+
+def gather_features(store, episodes: np.ndarray, frames: np.ndarray):
+    """Looks up the features of (episode, frame) rows: a (B, n_cams, tokens, width) float32 tensor."""
+    import torch
+
+    arr = np.stack([store.feature(int(e), int(f)) for e, f in zip(episodes, frames, strict=True)])
+    return torch.from_numpy(arr.astype(np.float32))
+
+
+def predict_pairs(model, store, episodes: np.ndarray, anchors: np.ndarray, currents: np.ndarray,
+                  batch_size: int = 512) -> np.ndarray:
+    """Decoder scores (label units) of pairs given as index columns, in batches, under no_grad."""
+    import torch
+
+    out = np.zeros(len(anchors), dtype=np.float64)
+    model.eval()
+    with torch.no_grad():
+        for s in range(0, len(anchors), batch_size):
+            sl = slice(s, s + batch_size)
+            out[sl] = model(gather_features(store, episodes[sl], anchors[sl]),
+                            gather_features(store, episodes[sl], currents[sl])).double().numpy()
+    return out
+
+
+def event_pair_mask(pairs: dict[str, np.ndarray], episodes: list[dict], delay_frames: int) -> np.ndarray:
+    """Pairs whose current frame lies after a perturbation plus the reaction delay.
+
+    A pair (anchor j, current t) of a dynamic episode is positive when some perturbation frame p of
+    its episode has j <= p and t >= p + delay_frames.
+    """
+    pert = {int(e["episode_index"]): list(e["perturbation_frames"] or []) for e in episodes
+            if e["condition"] == "dynamic"}
+    mask = np.zeros(len(pairs["anchor_frame"]), dtype=bool)
+    for ep, frames in pert.items():
+        sel = pairs["episode_index"] == ep
+        if not sel.any():
+            continue
+        a, t = pairs["anchor_frame"][sel], pairs["current_frame"][sel]
+        hit = np.zeros(len(a), dtype=bool)
+        for p in frames:
+            hit |= (a <= p) & (t >= p + delay_frames)
+        mask[np.flatnonzero(sel)] = hit
+    return mask
+
+
+def _batches(store, episodes: list[int], cfg: TrainDecoderConfig, epoch: int) -> Iterator[dict[str, np.ndarray]]:
+    """One epoch of training batches (index columns only), reproducible from (seed, epoch)."""
+    rng = np.random.default_rng([cfg.seed, epoch])
+    order = [episodes[i] for i in rng.permutation(len(episodes))]
+    for g in range(0, len(order), cfg.shuffle_episodes):
+        pairs = load_pairs(store, order[g:g + cfg.shuffle_episodes])
+        perm = rng.permutation(len(pairs["score"]))
+        for s in range(0, len(perm), cfg.batch_size):
+            idx = perm[s:s + cfg.batch_size]
+            yield {n: pairs[n][idx] for n in ("episode_index", "anchor_frame", "current_frame", "score")}
+
+
+# ------------------------------------------------------------------------------------------ loss
+def log_target(score, scale: float):
+    """The regression target, ``log1p(score / scale)``."""
+    import torch
+
+    return torch.log1p(torch.as_tensor(score, dtype=torch.float32).clamp_min(0) / scale)
+
+
+def loss_fn(pred_log, target_log, kind: str, delta: float):
+    import torch.nn.functional as F
+
+    if kind == "huber":
+        return F.huber_loss(pred_log, target_log, delta=delta)
+    if kind == "mse":
+        return F.mse_loss(pred_log, target_log)
+    raise DecoderError(f"loss = {kind!r}: expected 'huber' or 'mse'")
+
+
+def evaluate(model, store, val: dict[str, np.ndarray], positives: np.ndarray, cfg: TrainDecoderConfig,
+             scale: float) -> dict[str, Any]:
+    """Validation metrics: regression error, Spearman with the label, event-detection AUROC."""
+    import torch
+
+    pred = predict_pairs(model, store, val["episode_index"], val["anchor_frame"], val["current_frame"],
+                         cfg.eval_batch_size)
+    label = val["score"].astype(np.float64)
+    pred_log, label_log = np.log1p(pred / scale), np.log1p(np.clip(label, 0, None) / scale)
+    static = val["condition"] == "static"
+    out: dict[str, Any] = {
+        "n_val_pairs": int(len(label)),
+        "val_loss": float(loss_fn(torch.from_numpy(pred_log), torch.from_numpy(label_log), cfg.loss,
+                                  cfg.huber_delta)) if len(label) else float("nan"),
+        "mae_log": float(np.mean(np.abs(pred_log - label_log))) if len(label) else float("nan"),
+        "rmse_log": float(np.sqrt(np.mean((pred_log - label_log) ** 2))) if len(label) else float("nan"),
+        "mae": float(np.mean(np.abs(pred - label))) if len(label) else float("nan"),
+        "spearman": spearman(pred, label),
+        "n_event_pairs": int(positives.sum()), "n_static_pairs": int(static.sum()),
+        "auroc_event_vs_static": auroc(pred[positives], pred[static]),
+        # The same AUROC with the true label as the score: how separable the labels themselves are.
+        "label_auroc_event_vs_static": auroc(label[positives], label[static]),
+        "per_task": {},
+    }
+    for task in sorted(set(val["task"].tolist())):
+        sel = val["task"] == task
+        out["per_task"][task] = {"auroc_event_vs_static": auroc(pred[positives & sel], pred[static & sel]),
+                                 "spearman": spearman(pred[sel], label[sel]),
+                                 "n_event_pairs": int((positives & sel).sum()),
+                                 "n_static_pairs": int((static & sel).sum())}
+    return out
+
+
+# ------------------------------------------------------------------------------------------ stage
+def _comparable(cfg: TrainDecoderConfig) -> dict:
+    from eventvla.config import to_dict
+
+    d = to_dict(cfg)
+    for name in RESUMABLE_FIELDS:
+        d.pop(name, None)
+    return d
+
+
+def _lr_factor(step: int, cfg: TrainDecoderConfig) -> float:
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    frac = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
+
+
+def _prepare_output(out: Path, cfg: TrainDecoderConfig) -> None:
+    """Refuses to mix runs: a resumable run must have been started with the same config."""
+    import shutil
+
+    if cfg.overwrite and out.exists():
+        shutil.rmtree(out)
+    saved = out / "run_config.json"
+    if saved.is_file():
+        if json.loads(saved.read_text()) != _comparable(cfg):
+            raise DecoderError(f"{out}: holds a run with another config ({saved}); pass overwrite=true to start "
+                               "over or use a new output_dir")
+        if not cfg.resume and (out / "checkpoints").exists():
+            raise DecoderError(f"{out}: holds a partial run and resume=false; pass overwrite=true")
+
+
+def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
+    """Trains the decoder; resumable, skips a finished run with the same config.
+
+    Returns:
+        The final metrics (also written to ``metrics.json``).
+
+    Raises:
+        DecoderError: bad config, an events directory without usable pairs, a conflicting output_dir.
+        eventvla.events.shards.EventStoreError: the events directory is incomplete.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from eventvla.config import save_resolved
+    from eventvla.events.decoder import EventDecoder, save_decoder
+    from eventvla.events.shards import EventStore
+    from eventvla.io import atomic_write_bytes, atomic_write_json, atomic_write_text, is_done, mark_done
+    from eventvla.provenance import git_commit, sha256_file, versions
+
+    out = Path(cfg.output_dir)
+    _prepare_output(out, cfg)
+    if is_done(out):
+        log.info("%s: already complete, skipping", out)
+        return json.loads((out / "metrics.json").read_text())
+    torch.set_num_threads(cfg.threads)
+    store = EventStore(cfg.events_dir)
+    fps = float(store.manifest.get("fps", cfg.fps))
+    delay_frames = round(cfg.reaction_delay_s * fps)
+    split = split_episodes(store.episodes, cfg.val_fraction, cfg.seed)
+    if not split["train"]:
+        raise DecoderError(f"{cfg.events_dir}: no episodes to train on")
+    train_scores = load_pairs(store, split["train"])["score"]
+    if len(train_scores) == 0:
+        raise DecoderError(f"{cfg.events_dir}: the training episodes have no pairs")
+    n_cams, tokens, width = store.feature_shape
+    scale = cfg.decoder.score_scale or float(max(np.median(train_scores), 1e-8))
+    dcfg = dataclasses.replace(cfg.decoder, n_cams=n_cams, tokens=tokens, width=width, score_scale=scale)
+    try:
+        dcfg.validate()
+    except ValueError as err:
+        raise DecoderError(str(err)) from err
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "run_config.json", _comparable(cfg))
+    save_resolved(cfg, out)
+    atomic_write_json(out / "split.json", {"seed": cfg.seed, "val_fraction": cfg.val_fraction, **split})
+    val = load_pairs(store, split["val"], cfg.val_anchor_stride)
+    positives = event_pair_mask(val, store.episodes, delay_frames)
+
+    torch.manual_seed(cfg.seed)
+    model = EventDecoder(dcfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, cfg))
+    state = {"step": 0, "epoch": 0, "batch_in_epoch": 0}
+    ckpt_path = out / "checkpoints" / "last.pt"
+    history: list[dict] = []
+    if cfg.resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, weights_only=True)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        state = {k: int(ckpt[k]) for k in state}
+        log.info("resuming %s at step %d", out, state["step"])
+    if (out / "metrics.jsonl").is_file():  # evaluations after the checkpoint are redone
+        history = [m for m in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())
+                   if m["step"] <= state["step"]]
+
+    def checkpoint() -> None:
+        import io
+
+        buf = io.BytesIO()
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "torch_rng": torch.get_rng_state(), **state}, buf)
+        atomic_write_bytes(ckpt_path, buf.getvalue())
+
+    bar = tqdm(total=cfg.steps, initial=state["step"], desc="train-decoder", disable=not cfg.progress)
+    running: list[float] = []
+    metrics: dict[str, Any] = history[-1] if history else {}
+    while state["step"] < cfg.steps:
+        for bi, batch in enumerate(_batches(store, split["train"], cfg, state["epoch"])):
+            if bi < state["batch_in_epoch"]:
+                continue  # resume: these batches were consumed before the checkpoint
+            model.train()
+            za = gather_features(store, batch["episode_index"], batch["anchor_frame"])
+            zn = gather_features(store, batch["episode_index"], batch["current_frame"])
+            loss = loss_fn(model.forward_log(za, zn), log_target(batch["score"], scale), cfg.loss, cfg.huber_delta)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            running.append(loss.item())
+            state["step"] += 1
+            state["batch_in_epoch"] = bi + 1
+            bar.update(1)
+            bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}")
+            last = state["step"] >= cfg.steps
+            if state["step"] % cfg.eval_every == 0 or last:
+                metrics = {"step": state["step"], "epoch": state["epoch"], "lr": sched.get_last_lr()[0],
+                           "train_loss": float(np.mean(running)) if running else float("nan"),
+                           **evaluate(model, store, val, positives, cfg, scale)}
+                running = []
+                history.append(metrics)
+                atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in history))
+                bar.write(f"step {metrics['step']}: val_loss {metrics['val_loss']:.4f} spearman "
+                          f"{metrics['spearman']:.3f} auroc {metrics['auroc_event_vs_static']:.3f}")
+            if state["step"] % cfg.checkpoint_every == 0 or last:
+                checkpoint()
+            if last:
+                break
+        else:
+            state["epoch"] += 1
+            state["batch_in_epoch"] = 0
+    bar.close()
+
+    manifest_path = Path(cfg.events_dir) / "manifest.json"
+    metadata = {"score_scale": scale, "loss": cfg.loss, "steps": state["step"], "seed": cfg.seed,
+                "split": split, "fps": fps, "reaction_delay_frames": delay_frames,
+                "events_dir": str(Path(cfg.events_dir).resolve()),
+                "events_manifest_sha256": sha256_file(manifest_path), "cameras": list(store.cameras),
+                "chunk_size": store.manifest.get("chunk_size"), "delay_steps": store.manifest.get("delay_steps"),
+                "metrics": metrics, "versions": versions(), "git": git_commit()}
+    save_decoder(model, dcfg, out, metadata)
+    atomic_write_json(out / "metrics.json", metrics)
+    mark_done(out, {"steps": state["step"], "auroc_event_vs_static": metrics.get("auroc_event_vs_static")})
+    return metrics
