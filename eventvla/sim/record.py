@@ -1,0 +1,286 @@
+"""``eventvla sim record``: teleop episodes of the sim world written as ROS 2 MCAP and ROS 1 bags.
+
+The recorder drives :class:`~eventvla.sim.world.World` with :class:`~eventvla.sim.teleop.ScriptedTeleop`
+and turns each control step into the messages of data/README.md section 1: jpeg images of both
+cameras at 30 Hz, joint states at 100 Hz, the teleop command at 30 Hz, ``/episode/info`` at the start
+and ``/sim/perturbation`` on every event. Header stamps get a few ms of seeded jitter; log time is
+the sim clock from a fixed epoch. Episodes run in worker processes; every file is written under a
+temporary name and renamed, and a rerun skips the episodes whose file is complete.
+
+Usage:
+    cfg = RecordConfig(task="pick_place", condition="dynamic", episodes=EpisodeCounts(2, 2))
+    summary = record(cfg)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from eventvla.sim.logs import EPOCH_NS, Message, is_complete, read_metadata, write_bag, write_mcap
+from eventvla.sim.scene import CONDITIONS, LAYOUTS, TASKS
+
+FORMATS = ("mcap", "bag", "both")
+
+
+@dataclass(frozen=True)
+class EpisodeCounts:
+    """Episodes per task and condition."""
+
+    static: int = 20
+    dynamic: int = 40
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """What ``eventvla sim record`` records.
+
+    Attributes:
+        output_dir: Root of the logs; files go to ``<output_dir>/<task>/<condition>/ep<seed:06d>.<ext>``.
+        task: ``pick_place``, ``moving_target`` or ``all``.
+        condition: ``static``, ``dynamic`` or ``all``.
+        episodes: Episodes per condition (for each task).
+        seed: Seed of the first episode; episode ``i`` of a (task, condition) uses ``seed + i``.
+        format: ``mcap``, ``bag`` or ``both``.
+        image_size: Square camera images (pixels).
+        layout: ``default`` or ``wide`` (the base corpus: wider, mirrored layouts).
+        jpeg_quality: JPEG quality of the compressed images (0..100).
+        reaction_delay_s: The scripted operator's reaction delay.
+        time_limit_s: Longest episode (s of sim time).
+        stamp_jitter_ms: Standard deviation of the header stamp jitter (clipped at 3 sigma).
+        workers: Worker processes (1 records in this process).
+        start_method: ``spawn`` or ``forkserver`` (MuJoCo/EGL state must not be forked).
+    """
+
+    output_dir: str = "runs/sim/logs"
+    task: str = "all"
+    condition: str = "all"
+    episodes: EpisodeCounts = field(default_factory=EpisodeCounts)
+    seed: int = 0
+    format: str = "mcap"
+    image_size: int = 128
+    layout: str = "default"
+    jpeg_quality: int = 90
+    reaction_delay_s: float = 0.3
+    time_limit_s: float = 12.0
+    stamp_jitter_ms: float = 2.0
+    workers: int = 2
+    start_method: str = "spawn"
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    condition: str
+    seed: int
+    episode: int
+    stem: str  # output path without extension
+
+
+def _choices(value: str, allowed: tuple[str, ...], key: str) -> tuple[str, ...]:
+    if value == "all":
+        return allowed
+    if value not in allowed:
+        raise ValueError(f"config key '{key}': {value!r}, expected one of {(*allowed, 'all')}")
+    return (value,)
+
+
+def validate(cfg: RecordConfig) -> None:
+    """Raises ValueError naming the config key when a value is out of range."""
+    _choices(cfg.task, TASKS, "task")
+    _choices(cfg.condition, CONDITIONS, "condition")
+    checks = [("format", cfg.format in FORMATS, f"one of {FORMATS}"),
+              ("layout", cfg.layout in LAYOUTS, f"one of {LAYOUTS}"),
+              ("image_size", 16 <= cfg.image_size <= 1024, "16..1024"),
+              ("jpeg_quality", 1 <= cfg.jpeg_quality <= 100, "1..100"),
+              ("workers", cfg.workers >= 1, ">= 1"),
+              ("episodes", min(cfg.episodes.static, cfg.episodes.dynamic) >= 0, ">= 0 per condition"),
+              ("start_method", cfg.start_method in ("spawn", "forkserver"), "spawn or forkserver"),
+              ("reaction_delay_s", cfg.reaction_delay_s >= 0, ">= 0")]
+    for key, ok, expected in checks:
+        if not ok:
+            raise ValueError(f"config key '{key}': {getattr(cfg, key)!r}, expected {expected}")
+
+
+def extensions(fmt: str) -> tuple[str, ...]:
+    return {"mcap": (".mcap",), "bag": (".bag",), "both": (".mcap", ".bag")}[fmt]
+
+
+def jobs(cfg: RecordConfig) -> list[Job]:
+    """Every episode of the config, in a stable order."""
+    out = []
+    for task in _choices(cfg.task, TASKS, "task"):
+        for condition in _choices(cfg.condition, CONDITIONS, "condition"):
+            for i in range(getattr(cfg.episodes, condition)):
+                seed = cfg.seed + i
+                stem = str(Path(cfg.output_dir) / task / condition / f"ep{seed:06d}")
+                out.append(Job(task, condition, seed, i, stem))
+    return out
+
+
+def _jitter(rng: np.random.Generator, sigma_ms: float) -> int:
+    return int(round(float(np.clip(rng.normal(0.0, sigma_ms), -3 * sigma_ms, 3 * sigma_ms)) * 1e6))
+
+
+def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
+    """Simulates one teleop episode and returns its messages and a summary (stages, events, time)."""
+    import cv2
+
+    from eventvla.sim.teleop import ScriptedTeleop
+    from eventvla.sim.world import JOINT_NAMES, World, WorldConfig
+
+    wcfg = WorldConfig(task=job.task, condition=job.condition, image_size=cfg.image_size, seed=job.seed,
+                       layout=cfg.layout, time_limit_s=cfg.time_limit_s)
+    rng = np.random.default_rng([job.seed, 104729])  # stamp jitter only
+    encode = [int(cv2.IMWRITE_JPEG_QUALITY), cfg.jpeg_quality]
+    info = {"instruction": "", "task": job.task, "condition": job.condition, "seed": job.seed,
+            "episode": job.episode}
+    msgs: list[Message] = []
+
+    def ns(t: float) -> int:
+        return EPOCH_NS + int(round(t * 1e9))
+
+    def joints(topic: str, t: float, pos, vel) -> Message:
+        return Message(topic, ns(t), ns(t) + _jitter(rng, cfg.stamp_jitter_ms), names=JOINT_NAMES,
+                       position=tuple(float(x) for x in pos), velocity=tuple(float(x) for x in vel))
+
+    with World(wcfg) as world:
+        obs = world.reset()
+        teleop = ScriptedTeleop(world, reaction_delay_s=cfg.reaction_delay_s, seed=job.seed)
+        info["instruction"] = obs.instruction
+        msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
+        n_events, last_cmd = 0, None
+        while True:
+            for cam, img in obs.images.items():
+                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), encode)
+                assert ok
+                msgs.append(Message(f"/camera/{cam}/compressed", ns(obs.t), ns(obs.t) + _jitter(rng, cfg.stamp_jitter_ms),
+                                    frame_id=f"{cam}_camera", data=buf.tobytes()))
+            for t, pos, vel in world.joint_samples:
+                msgs.append(joints("/joint_states", t, pos, vel))
+            for p in world.perturbations[n_events:]:
+                msgs.append(Message("/sim/perturbation", ns(p.t), text=json.dumps(p.to_json(), sort_keys=True)))
+            n_events = len(world.perturbations)
+            if world.done:
+                break
+            action = teleop.act(obs)
+            cmd_vel = np.zeros(4) if last_cmd is None else (action - last_cmd) * 30.0
+            msgs.append(joints("/teleop/command", obs.t, action, cmd_vel))
+            last_cmd = action
+            obs = world.step(action)
+        summary = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
+                   "duration_s": round(world.t, 4), "stages": world.stages(), "stage_times": world.stage_times(),
+                   "obstacle_contact": world.obstacle_contact,
+                   "perturbations": [p.to_json() for p in world.perturbations]}
+    return msgs, summary
+
+
+def record_job(cfg: RecordConfig, job: Job) -> dict:
+    """Records one episode into every requested format; skips the formats already complete."""
+    todo = [ext for ext in extensions(cfg.format) if not is_complete(job.stem + ext)]
+    if not todo:
+        return {**_summary_from_file(job, cfg.format), "skipped": True}
+    Path(job.stem).parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    msgs, summary = run_episode(cfg, job)
+    sim_s = time.perf_counter() - start
+    info = json.loads(msgs[0].text)
+    for ext in todo:
+        if ext == ".mcap":
+            write_mcap(job.stem + ext, msgs, {"episode": info, "eventvla": _outcome(summary, cfg)})
+        else:
+            write_bag(job.stem + ext, msgs)
+    return {**summary, "skipped": False, "sim_wall_s": round(sim_s, 4),
+            "wall_s": round(time.perf_counter() - start, 4), "files": [job.stem + ext for ext in todo]}
+
+
+def _outcome(summary: dict, cfg: RecordConfig) -> dict[str, str]:
+    return {"stages": json.dumps(summary["stages"], sort_keys=True), "duration_s": str(summary["duration_s"]),
+            "perturbations": str(len(summary["perturbations"])), "image_size": str(cfg.image_size),
+            "layout": cfg.layout, "reaction_delay_s": str(cfg.reaction_delay_s)}
+
+
+def _summary_from_file(job: Job, fmt: str) -> dict:
+    """What a skipped episode's MCAP metadata says of its outcome (unknown for bags only)."""
+    base = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode}
+    if fmt == "bag":
+        return base
+    meta = read_metadata(job.stem + ".mcap").get("eventvla", {})
+    if "stages" in meta:
+        base.update(stages=json.loads(meta["stages"]), duration_s=float(meta["duration_s"]))
+    return base
+
+
+def _worker(args: tuple[RecordConfig, Job]) -> dict:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    return record_job(*args)
+
+
+def _results(cfg: RecordConfig, todo: list[Job]) -> Iterator[dict]:
+    if cfg.workers == 1 or len(todo) <= 1:
+        for job in todo:
+            yield record_job(cfg, job)
+        return
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context(cfg.start_method)) as pool:
+        futures = [pool.submit(_worker, (cfg, job)) for job in todo]
+        for fut in as_completed(futures):
+            yield fut.result()
+
+
+def success_table(results: list[dict]) -> dict[str, dict[str, dict]]:
+    """Success rate (``full`` stage) per task and condition over the episodes with a known outcome."""
+    table: dict[str, dict[str, dict]] = {}
+    for r in results:
+        if "stages" not in r:
+            continue
+        cell = table.setdefault(r["task"], {}).setdefault(r["condition"], {"episodes": 0, "success": 0})
+        cell["episodes"] += 1
+        cell["success"] += int(r["stages"]["full"])
+    for conds in table.values():
+        for cell in conds.values():
+            cell["rate"] = round(cell["success"] / cell["episodes"], 4)
+    return table
+
+
+def record(cfg: RecordConfig) -> dict:
+    """Records every episode of ``cfg`` and writes ``record_summary.json`` + ``config.yaml``.
+
+    Returns:
+        The summary: per-episode results, success table, wall time and sim time.
+    """
+    from tqdm import tqdm
+
+    from eventvla.config import save_resolved, to_dict
+    from eventvla.io import atomic_write_json
+    from eventvla.provenance import git_commit, versions
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    validate(cfg)
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    all_jobs = jobs(cfg)
+    start = time.perf_counter()
+    results = []
+    for result in tqdm(_results(cfg, all_jobs), total=len(all_jobs), desc="sim record", unit="ep"):
+        results.append(result)
+    wall = time.perf_counter() - start
+    results.sort(key=lambda r: (r["task"], r["condition"], r["seed"]))
+    recorded = [r for r in results if not r.get("skipped")]
+    sim_s = sum(r["duration_s"] for r in recorded)
+    summary = {"config": to_dict(cfg), "versions": versions(), "git": git_commit(),
+               "episodes": len(results), "recorded": len(recorded), "skipped": len(results) - len(recorded),
+               "wall_s": round(wall, 3), "sim_s": round(sim_s, 3),
+               "realtime_factor": round(sim_s / wall, 3) if recorded and wall > 0 else None,
+               "success": success_table(results), "results": results}
+    save_resolved(cfg, out)
+    atomic_write_json(out / "record_summary.json", summary)
+    return summary

@@ -1,0 +1,114 @@
+"""``eventvla sim video``: mp4 clips of scripted teleop episodes, one per task and condition.
+
+Each frame is the scene camera, with the wrist camera beside it; for half a second after each
+perturbation a red bar along the top marks the event. Written with PyAV (H.264, yuv420p) under a
+temporary name and renamed.
+
+Usage:
+    paths = render_videos(VideoConfig(output_dir="runs/sim/videos", seed=3))
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from eventvla.sim.record import _choices
+from eventvla.sim.scene import CONDITIONS, CONTROL_HZ, LAYOUTS, TASKS
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    """What ``eventvla sim video`` renders.
+
+    Attributes:
+        output_dir: Folder of the clips ``<task>_<condition>_ep<seed:06d>.mp4``.
+        task: ``pick_place``, ``moving_target`` or ``all``.
+        condition: ``static``, ``dynamic`` or ``all``.
+        seed: Episode seed (the same seed gives the same layout as ``sim record``).
+        image_size: Pixels of each camera view.
+        wrist: Put the wrist camera beside the scene camera.
+        layout: ``default`` or ``wide``.
+        reaction_delay_s: The scripted operator's reaction delay.
+        crf: H.264 quality (lower is better).
+    """
+
+    output_dir: str = "runs/sim/videos"
+    task: str = "all"
+    condition: str = "all"
+    seed: int = 0
+    image_size: int = 256
+    wrist: bool = True
+    layout: str = "default"
+    reaction_delay_s: float = 0.3
+    crf: int = 23
+
+
+def episode_frames(task: str, condition: str, seed: int, image_size: int, wrist: bool = True,
+                   layout: str = "default", reaction_delay_s: float = 0.3) -> tuple[list[np.ndarray], dict]:
+    """Runs one teleop episode and returns its RGB frames and the world's stage checks."""
+    from eventvla.sim.teleop import ScriptedTeleop
+    from eventvla.sim.world import World, WorldConfig
+
+    frames = []
+    with World(WorldConfig(task=task, condition=condition, seed=seed, image_size=image_size, layout=layout)) as world:
+        obs = world.reset()
+        teleop = ScriptedTeleop(world, reaction_delay_s=reaction_delay_s, seed=seed)
+        while True:
+            views = [obs.images["front"], obs.images["wrist"]] if wrist else [obs.images["front"]]
+            frame = np.concatenate(views, axis=1)
+            if any(0 <= obs.t - p.t < 0.5 for p in world.perturbations):
+                frame = frame.copy()
+                frame[: max(image_size // 32, 2)] = (220, 30, 30)
+            frames.append(frame)
+            if world.done:
+                break
+            obs = world.step(teleop.act(obs))
+        return frames, world.stages()
+
+
+def write_mp4(path: Path | str, frames: list[np.ndarray], fps: int = CONTROL_HZ, crf: int = 23) -> Path:
+    """Encodes RGB frames as H.264 mp4 (dimensions rounded down to even); atomic."""
+    import av
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.mp4")
+    h, w = (frames[0].shape[0] // 2) * 2, (frames[0].shape[1] // 2) * 2
+    try:
+        with av.open(str(tmp), "w") as container:
+            stream = container.add_stream("libx264", rate=fps)
+            stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+            stream.options = {"crf": str(crf)}
+            for frame in frames:
+                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame[:h, :w]), format="rgb24")))
+            container.mux(stream.encode(None))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def render_videos(cfg: VideoConfig) -> list[Path]:
+    """Renders one clip per selected task and condition; returns their paths.
+
+    Raises:
+        ValueError: a config value is out of range (the message names the key).
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if cfg.layout not in LAYOUTS:
+        raise ValueError(f"config key 'layout': {cfg.layout!r}, expected one of {LAYOUTS}")
+    if not 32 <= cfg.image_size <= 1024:
+        raise ValueError(f"config key 'image_size': {cfg.image_size}, expected 32..1024")
+    paths = []
+    for task in _choices(cfg.task, TASKS, "task"):
+        for condition in _choices(cfg.condition, CONDITIONS, "condition"):
+            frames, _ = episode_frames(task, condition, cfg.seed, cfg.image_size, cfg.wrist, cfg.layout,
+                                       cfg.reaction_delay_s)
+            paths.append(write_mp4(Path(cfg.output_dir) / f"{task}_{condition}_ep{cfg.seed:06d}.mp4", frames,
+                                   crf=cfg.crf))
+    return paths
