@@ -83,7 +83,6 @@ def read_log(path: Path, topics: set[str]) -> Log:
 
 
 def _read_mcap(path: Path, topics: set[str]) -> Log:
-    from mcap.exceptions import McapError
     from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
     from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
     from mcap_ros2.decoder import DecoderFactory
@@ -137,9 +136,10 @@ def _read_mcap(path: Path, topics: set[str]) -> Log:
                 if isinstance(record, Chunk):
                     try:
                         inner = breakup_chunk(record, validate_crc=True)
-                    except CRCValidationError as err:
-                        bad_chunks.append(f"chunk with messages at log time {record.message_start_time}.."
-                                          f"{record.message_end_time} ns ({err})")
+                    except (CRCValidationError, Exception) as err:  # noqa: B014 (zstd/lz4 raise their own)
+                        kind = "CRC mismatch" if isinstance(err, CRCValidationError) else type(err).__name__
+                        bad_chunks.append(f"corrupt chunk ({kind}: {err}) holding messages at log time "
+                                          f"{record.message_start_time}..{record.message_end_time} ns")
                         continue
                     chunks_ok += 1
                     for r in inner:
@@ -151,7 +151,7 @@ def _read_mcap(path: Path, topics: set[str]) -> Log:
                     complete = True
         except LogError:
             raise
-        except (McapError, EOFError, ValueError, OSError, Exception) as err:
+        except Exception as err:  # noqa: BLE001 (a damaged stream raises EndOfFile, struct.error, zstd errors...)
             if not chunks_ok and not out:
                 raise LogError(str(path), f"not a readable MCAP file ({type(err).__name__}: {err})") from err
             # A truncated file ends mid-record: keep every complete chunk read so far.

@@ -92,13 +92,17 @@ def with_fields(msgs: list[Msg], topic: str, fn) -> list[Msg]:
 
 
 def write_log(path: Path | str, msgs: list[Msg], fmt: str | None = None,
-              metadata: dict[str, dict[str, str]] | None = None) -> Path:
-    """Writes ``msgs`` as ``fmt`` (default from the suffix: ``.mcap`` -> mcap, ``.bag`` -> ROS 1)."""
+              metadata: dict[str, dict[str, str]] | None = None, chunk_bytes: int = 64 * 1024,
+              compression: str = "zstd") -> Path:
+    """Writes ``msgs`` as ``fmt`` (default from the suffix: ``.mcap`` -> mcap, ``.bag`` -> ROS 1).
+
+    ``chunk_bytes`` and ``compression`` (``zstd``, ``lz4``, ``none``) apply to MCAP files only.
+    """
     path = Path(path)
     fmt = fmt or {".mcap": "mcap", ".bag": "bag"}[path.suffix]
     path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "mcap":
-        _write_mcap(path, msgs, metadata or {})
+        _write_mcap(path, msgs, metadata or {}, chunk_bytes, compression)
     elif fmt == "bag":
         _write_bag1(path, msgs)
     elif fmt in ("rosbag2-sqlite3", "rosbag2-mcap"):
@@ -113,13 +117,14 @@ def _stamp(stamp_s: float) -> tuple[int, int]:
     return sec, int(round((stamp_s - sec) * 1e9)) % 1_000_000_000
 
 
-def _write_mcap(path: Path, msgs: list[Msg], metadata: dict) -> None:
+def _write_mcap(path: Path, msgs: list[Msg], metadata: dict, chunk_bytes: int, compression: str) -> None:
+    from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
     with open(path, "wb") as f:
-        writer = Writer(f, chunk_size=64 * 1024)
+        writer = Writer(f, chunk_size=chunk_bytes, compression=CompressionType[compression.upper()])
         schemas = {}
         for m in msgs:
             if m.msgtype not in schemas:
