@@ -1,0 +1,160 @@
+"""The TorchScript bundle: export from a tiny random-init policy (via the adapter) and a random-init
+decoder, load checks, and scores that match the Python modules in a process importing only torch."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from eventvla.events.decoder import DecoderConfig, EventDecoder, load_decoder, save_decoder
+from eventvla.io import atomic_write_json
+from eventvla.policy.adapter import build_policy, load_policy, save_policy
+from eventvla.policy.variants import PolicyConfig
+from eventvla.runtime.bundle import (
+    BUNDLE_JSON,
+    FORMAT_VERSION,
+    PARTS,
+    BundleError,
+    ExportConfig,
+    export_bundle,
+    load_bundle,
+    resize_with_pad,
+)
+from eventvla.runtime.schedulers import SchedulerConfig
+
+# 64 px cameras and a 56 px policy: the bundle must resize exactly like the policy does
+FEATURES = {"observation.images.front": {"shape": [64, 64, 3]}, "observation.images.wrist": {"shape": [64, 64, 3]},
+            "observation.state": {"shape": [4]}, "action": {"shape": [4], "names": ["x", "y", "z", "gripper"]}}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("run")
+    policy = build_policy(PolicyConfig(variant="tiny", device="cpu"), FEATURES, seed=0)
+    save_policy(policy, root / "finetune" / "final")
+    n, t, w = policy.feature_shape
+    torch.manual_seed(1)
+    dcfg = DecoderConfig(n_cams=n, tokens=t, width=w, pool_grid=2, score_scale=0.05)
+    save_decoder(EventDecoder(dcfg), dcfg, root / "decoder", metadata={"note": "random init"})
+    atomic_write_json(root / "thresholds.json", {"percentile": 90, "consecutive": 2, "tasks": {
+        "pick_place": {"threshold": 0.031, "n_static_pairs": 10}, "moving_target": {"threshold": 0.02,
+                                                                                   "n_static_pairs": 8}}})
+    export_bundle(ExportConfig(run_dir=str(root), policy_dir=str(root / "finetune/final"),
+                               decoder_dir=str(root / "decoder"), thresholds=str(root / "thresholds.json"),
+                               output_dir=str(root / "bundle")))
+    return root
+
+
+@pytest.mark.parametrize("shape", [(64, 64), (128, 96), (56, 56), (30, 70)])
+def test_scripted_resize_equals_lerobots(shape):
+    from lerobot.policies.common.vla_utils import resize_with_pad_torch
+
+    x = torch.rand(3, 3, *shape)
+    ref = resize_with_pad_torch(x.permute(0, 2, 3, 1), 56, 56).permute(0, 3, 1, 2)
+    got = torch.jit.script(resize_with_pad)(x, 56, 56)
+    assert got.shape == ref.shape and torch.equal(got, ref)
+
+
+def test_bundle_layout_and_metadata(run_dir):
+    bundle = load_bundle(run_dir / "bundle")
+    meta = bundle.meta
+    assert meta["format_version"] == FORMAT_VERSION and meta["estimator"]["image_shape"] == [3, 64, 64]
+    assert bundle.cameras == ["observation.images.front", "observation.images.wrist"]
+    assert bundle.threshold("pick_place") == pytest.approx(0.031)
+    assert meta["scheduler"]["horizon"] == 50 and meta["scheduler"]["estimator_every"] == 2
+    assert meta["scheduler"]["beta"] == 1.2 and meta["scheduler"]["delay_steps"] == 5
+    assert len(meta["policy"]["checkpoint_sha256"]) == 64 and meta["policy"]["variant"] == "tiny"
+    assert meta["provenance"]["versions"]["torch"] == torch.__version__.split("+")[0] or \
+        meta["provenance"]["versions"]["torch"] == torch.__version__
+    assert meta["verification"]["max_abs_diff"] <= 1e-5
+    assert bundle.scheduler_config(name="fixed_gap") == SchedulerConfig(name="fixed_gap")
+    for part in PARTS.values():  # the metadata travels inside every TorchScript file too
+        extra = {BUNDLE_JSON: ""}
+        torch.jit.load(str(run_dir / "bundle" / part), _extra_files=extra)
+        assert json.loads(extra[BUNDLE_JSON])["thresholds"]["tasks"]["moving_target"] == 0.02
+    with pytest.raises(BundleError, match="calibrated tasks"):
+        bundle.threshold("stacking")
+
+
+def test_bundle_scores_match_python_modules_in_a_torch_only_process(run_dir, tmp_path):
+    policy = load_policy(run_dir / "finetune" / "final", device="cpu")
+    decoder, _, _ = load_decoder(run_dir / "decoder")
+    vision = policy.vision_encoder().eval()
+    gen = torch.Generator().manual_seed(7)
+    anchor, current = torch.rand(2, 2, 3, 64, 64, generator=gen), torch.rand(2, 2, 3, 64, 64, generator=gen)
+    with torch.no_grad():
+        feats = vision(anchor)
+        expected = decoder(feats, vision(current))
+    torch.save({"anchor": anchor, "current": current, "feats": feats, "expected": expected},
+               tmp_path / "io.pt")
+    script = textwrap.dedent(f"""
+        import importlib.abc, json, sys
+        class Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path, target=None):
+                if name.split(".")[0] == "eventvla":
+                    raise ImportError("eventvla must not be imported here")
+        sys.meta_path.insert(0, Block())
+        import torch
+        io = torch.load({str(tmp_path / "io.pt")!r})
+        extra = {{"bundle.json": ""}}
+        est = torch.jit.load({str(run_dir / "bundle" / "estimator.pt")!r}, _extra_files=extra)
+        meta = json.loads(extra["bundle.json"])
+        with torch.no_grad():
+            a = est(io["feats"], io["current"])
+            b = est.score_images(io["anchor"], io["current"])
+            f = est.encode(io["anchor"])
+        print(json.dumps({{"fwd": (a - io["expected"]).abs().max().item(),
+                          "img": (b - io["expected"]).abs().max().item(),
+                          "feat": (f - io["feats"]).abs().max().item(),
+                          "thr": meta["thresholds"]["tasks"]["pick_place"],
+                          "eventvla": any(m.startswith("eventvla") for m in sys.modules)}}))
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["fwd"] <= 1e-5 and res["img"] <= 1e-5 and res["feat"] <= 1e-5
+    assert res["thr"] == pytest.approx(0.031) and not res["eventvla"]
+    assert expected.abs().max() > 0  # a real score, not a constant zero
+
+
+def test_wrong_image_shape_fails_clearly(run_dir):
+    bundle = load_bundle(run_dir / "bundle")
+    with pytest.raises(Exception, match="bundle.json"):
+        bundle.estimator.encode(torch.rand(1, 2, 3, 32, 32))
+
+
+def test_load_refuses_other_version_missing_parts_and_modified_files(run_dir, tmp_path):
+    import shutil
+
+    broken = tmp_path / "b"
+    shutil.copytree(run_dir / "bundle", broken)
+    meta = json.loads((broken / BUNDLE_JSON).read_text())
+    (broken / BUNDLE_JSON).write_text(json.dumps({**meta, "format_version": 99}))
+    with pytest.raises(BundleError, match="format_version"):
+        load_bundle(broken)
+    (broken / BUNDLE_JSON).write_text(json.dumps(meta))
+    (broken / "thresholds.json").write_text("{}")
+    with pytest.raises(BundleError, match="sha256"):
+        load_bundle(broken)
+    (broken / PARTS["decoder"]).unlink()
+    with pytest.raises(BundleError, match="decoder.pt"):
+        load_bundle(broken)
+    with pytest.raises(BundleError, match="no such bundle"):
+        load_bundle(tmp_path / "nope")
+
+
+def test_export_refuses_inconsistent_inputs(run_dir, tmp_path):
+    base = dict(run_dir=str(run_dir), policy_dir=str(run_dir / "finetune/final"),
+                decoder_dir=str(run_dir / "decoder"), thresholds=str(run_dir / "thresholds.json"))
+    with pytest.raises(BundleError, match="exists"):
+        export_bundle(ExportConfig(**base, output_dir=str(run_dir / "bundle")))
+    with pytest.raises(BundleError, match="horizon"):
+        export_bundle(ExportConfig(**base, output_dir=str(tmp_path / "x"),
+                                   scheduler=SchedulerConfig(horizon=40)))
+    with pytest.raises(BundleError, match="none.json"):
+        export_bundle(ExportConfig(**{**base, "thresholds": str(tmp_path / "none.json")},
+                                   output_dir=str(tmp_path / "y")))
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
