@@ -1,0 +1,24 @@
+"""Helpers of the sim tests: run a scripted teleop episode without rendering."""
+
+import pytest
+
+from eventvla.sim.teleop import ScriptedTeleop
+from eventvla.sim.world import World, WorldConfig
+
+
+def run_teleop(task, condition, seed, reaction_delay_s=0.3, render=False, **world):
+    """Runs one episode to ``done``; returns (world, teleop, observations). The world is closed."""
+    w = World(WorldConfig(task=task, condition=condition, seed=seed, render=render, **world))
+    obs = w.reset()
+    teleop = ScriptedTeleop(w, reaction_delay_s=reaction_delay_s, seed=seed)
+    observations = [obs]
+    while not w.done:
+        obs = w.step(teleop.act(obs))
+        observations.append(obs)
+    w.close()
+    return w, teleop, observations
+
+
+@pytest.fixture
+def teleop_episode():
+    return run_teleop

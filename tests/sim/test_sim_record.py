@@ -1,0 +1,132 @@
+"""Recorded logs: real ROS 2 MCAP and ROS 1 bags that AnyReader and the mcap reader open, with the
+topics, rates, stamps and metadata of data/README.md section 1; reproducible; resumable."""
+
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eventvla.sim.logs import EPOCH_NS, is_complete, read_metadata
+from eventvla.sim.record import EpisodeCounts, RecordConfig, jobs, record, validate
+
+TOPICS = {
+    "/camera/front/compressed": "sensor_msgs/msg/CompressedImage",
+    "/camera/wrist/compressed": "sensor_msgs/msg/CompressedImage",
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/teleop/command": "sensor_msgs/msg/JointState",
+    "/episode/info": "std_msgs/msg/String",
+    "/sim/perturbation": "std_msgs/msg/String",
+}
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(output_dir=str(tmp_path / "logs"), task="pick_place", condition="dynamic",
+                episodes=EpisodeCounts(static=0, dynamic=1), format="both", image_size=64, workers=1)
+    return RecordConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("rec")
+    summary = record(_cfg(tmp))
+    return tmp / "logs" / "pick_place" / "dynamic" / "ep000000", summary
+
+
+def _read_any(path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    out = defaultdict(list)
+    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        for conn, log_ns, raw in reader.messages():
+            out[conn.topic].append((log_ns, reader.deserialize(raw, conn.msgtype)))
+    return types, out
+
+
+@pytest.mark.parametrize("ext", [".mcap", ".bag"])
+def test_anyreader_sees_the_contract_topics_rates_and_stamps(recorded, ext):
+    import cv2
+
+    stem, summary = recorded
+    types, msgs = _read_any(str(stem) + ext)
+    assert types == TOPICS
+    duration = summary["results"][0]["duration_s"]
+    frames = round(duration * 30) + 1
+    assert len(msgs["/camera/front/compressed"]) == len(msgs["/camera/wrist/compressed"]) == frames
+    assert len(msgs["/teleop/command"]) == frames - 1
+    assert len(msgs["/joint_states"]) == round(duration * 100) + 1
+    for topic, hz in [("/camera/front/compressed", 30), ("/joint_states", 100), ("/teleop/command", 30)]:
+        log = np.array([t for t, _ in msgs[topic]])
+        assert np.allclose(np.diff(log) / 1e9, 1 / hz, atol=1e-6), topic  # log time is the sim clock
+        stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, m in msgs[topic]])
+        jitter_ms = (stamps - log) / 1e6
+        assert 0.3 < np.std(jitter_ms) < 5 and np.abs(jitter_ms).max() < 10, topic
+    assert msgs["/episode/info"][0][0] == EPOCH_NS
+    info = json.loads(msgs["/episode/info"][0][1].data)
+    assert info == {"instruction": "pick up the red cube and place it on the plate", "task": "pick_place",
+                    "condition": "dynamic", "seed": 0, "episode": 0}
+    joint = msgs["/joint_states"][-1][1]
+    assert list(joint.name) == ["x", "y", "z", "gripper"] and len(joint.position) == len(joint.velocity) == 4
+    image = msgs["/camera/wrist/compressed"][10][1]
+    assert image.format == "jpeg"
+    assert cv2.imdecode(np.asarray(image.data, np.uint8), cv2.IMREAD_COLOR).shape == (64, 64, 3)
+    events = [json.loads(m.data) for _, m in msgs["/sim/perturbation"]]
+    assert events and events[0]["kind"] == "obstacle_moved"
+    assert [round(e["t"], 6) for e in events] == [p["t"] for p in summary["results"][0]["perturbations"]]
+    assert all(abs(t - EPOCH_NS - e["t"] * 1e9) < 1e3 for (t, _), e in zip(msgs["/sim/perturbation"], events, strict=True))
+
+
+def test_mcap_reader_decodes_and_finds_the_episode_metadata(recorded):
+    from mcap_ros2.reader import read_ros2_messages
+
+    stem, _ = recorded
+    counts = Counter(m.channel.topic for m in read_ros2_messages(str(stem) + ".mcap"))
+    assert set(counts) == set(TOPICS) and counts["/episode/info"] == 1
+    meta = read_metadata(str(stem) + ".mcap")
+    assert meta["episode"] == {"instruction": "pick up the red cube and place it on the plate",
+                               "task": "pick_place", "condition": "dynamic", "seed": "0", "episode": "0"}
+    assert json.loads(meta["eventvla"]["stages"])["full"] is True
+
+
+def test_same_seed_gives_identical_files(recorded, tmp_path):
+    stem, _ = recorded
+    record(_cfg(tmp_path))
+    again = tmp_path / "logs" / "pick_place" / "dynamic" / "ep000000"
+    for ext in (".mcap", ".bag"):
+        assert Path(str(again) + ext).read_bytes() == Path(str(stem) + ext).read_bytes(), ext
+
+
+def test_rerun_skips_complete_files_and_redoes_truncated_ones(tmp_path):
+    cfg = _cfg(tmp_path, task="moving_target", condition="static", episodes=EpisodeCounts(2, 0), format="mcap")
+    first = record(cfg)
+    assert first["recorded"] == 2 and first["success"]["moving_target"]["static"]["success"] == 2
+    paths = [Path(j.stem + ".mcap") for j in jobs(cfg)]
+    assert [p.name for p in paths] == ["ep000000.mcap", "ep000001.mcap"]
+    data = paths[1].read_bytes()
+    paths[1].write_bytes(data[: len(data) // 2])
+    assert not is_complete(paths[1]) and is_complete(paths[0])
+    second = record(cfg)
+    assert (second["recorded"], second["skipped"]) == (1, 1)
+    assert paths[1].read_bytes() == data
+    assert second["success"]["moving_target"]["static"]["episodes"] == 2  # read back from the metadata
+    assert not list(paths[0].parent.glob(".*tmp*"))
+    assert (tmp_path / "logs" / "config.yaml").is_file()
+
+
+def test_parallel_workers_write_the_same_logs(tmp_path):
+    serial = _cfg(tmp_path / "a", task="moving_target", episodes=EpisodeCounts(0, 2), format="mcap")
+    parallel = _cfg(tmp_path / "b", task="moving_target", episodes=EpisodeCounts(0, 2), format="mcap", workers=2)
+    record(serial)
+    record(parallel)
+    for a, b in zip(jobs(serial), jobs(parallel), strict=True):
+        assert Path(a.stem + ".mcap").read_bytes() == Path(b.stem + ".mcap").read_bytes()
+
+
+def test_bad_values_name_the_key(tmp_path):
+    with pytest.raises(ValueError, match="format"):
+        validate(_cfg(tmp_path, format="zip"))
+    with pytest.raises(ValueError, match="task"):
+        validate(_cfg(tmp_path, task="juggle"))

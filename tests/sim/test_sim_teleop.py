@@ -1,0 +1,58 @@
+"""The scripted teleoperator: completes every task and condition, reacts after its reaction delay."""
+
+import numpy as np
+import pytest
+
+SEEDS = (0, 1, 2)
+
+
+@pytest.mark.parametrize("task", ["pick_place", "moving_target"])
+@pytest.mark.parametrize("condition", ["static", "dynamic"])
+def test_teleop_completes_the_task(teleop_episode, task, condition):
+    for seed in SEEDS:
+        w, _, _ = teleop_episode(task, condition, seed)
+        assert w.stages() == {"pick": True, "avoid": True, "place": True, "full": True}, (task, condition, seed)
+        assert not w.obstacle_contact and w.t < 9.0
+        if condition == "dynamic":
+            assert w.perturbations, "a dynamic episode without perturbation"
+
+
+def _plan_changes(teleop, jump_m):
+    times = np.array([t for t, _, _ in teleop.plan_log])
+    waypoints = np.array([p[:2] for _, p, _ in teleop.plan_log])
+    moved = np.r_[False, np.linalg.norm(np.diff(waypoints, axis=0), axis=1) > jump_m]
+    return times[moved]
+
+
+@pytest.mark.parametrize("task,jump_m", [("pick_place", 0.01), ("moving_target", 1e-3)])
+@pytest.mark.parametrize("delay_s", [0.3, 0.5])
+def test_plan_changes_after_the_reaction_delay_not_before(teleop_episode, task, jump_m, delay_s):
+    step = 1 / 30
+    for seed in SEEDS:
+        w, teleop, _ = teleop_episode(task, "dynamic", seed, reaction_delay_s=delay_s)
+        changes = _plan_changes(teleop, jump_m)
+        assert w.perturbations
+        for p in w.perturbations:
+            after = changes[changes >= p.t - 1e-9] - p.t
+            assert after.size, f"no reaction to {p}"
+            # The plate starts sliding one control step after its event is logged.
+            assert delay_s - 1e-6 <= after[0] <= delay_s + step + 0.1, (seed, p, after[0])
+
+
+def test_motion_is_smooth_and_bounded(teleop_episode):
+    _, _, obs = teleop_episode("pick_place", "dynamic", 0)
+    states = np.array([o.state[:3] for o in obs])
+    speed = np.linalg.norm(np.diff(states, axis=0), axis=1) * 30
+    assert speed.max() < 0.35  # m/s (the operator's cap is <= 0.25; tracking overshoot is small)
+    accel = np.linalg.norm(np.diff(states, n=2, axis=0), axis=1) * 900
+    assert np.percentile(accel, 99) < 3.0  # m/s^2
+
+
+def test_operators_vary_per_episode():
+    from eventvla.sim.teleop import ScriptedTeleop
+    from eventvla.sim.world import World, WorldConfig
+
+    with World(WorldConfig(render=False)) as w:
+        a, b = ScriptedTeleop(w, seed=1), ScriptedTeleop(w, seed=2)
+        assert a.vmax != b.vmax and a.carry_z != b.carry_z
+        assert ScriptedTeleop(w, seed=1).vmax == a.vmax
