@@ -37,7 +37,8 @@ from eventvla.events.metrics import auroc, spearman
 log = logging.getLogger(__name__)
 
 #: Fields that may change between a run and its resume (they do not change what is learned so far).
-RESUMABLE_FIELDS = ("steps", "eval_every", "checkpoint_every", "threads", "resume", "overwrite", "progress")
+RESUMABLE_FIELDS = ("steps", "eval_every", "checkpoint_every", "threads", "resume", "overwrite", "progress",
+                    "max_steps_per_run")
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,8 @@ class TrainDecoderConfig:
         resume: Continue from ``checkpoints/last.pt`` when present.
         overwrite: Start over even when ``output_dir`` holds a finished or partial run.
         progress: Show a tqdm progress bar.
+        max_steps_per_run: Stop (after a checkpoint) once this invocation has taken this many steps,
+            for time-limited jobs; rerun to continue. 0 = run to ``steps``.
     """
 
     events_dir: str = "runs/sim/events"
@@ -97,6 +100,7 @@ class TrainDecoderConfig:
     resume: bool = True
     overwrite: bool = False
     progress: bool = True
+    max_steps_per_run: int = 0
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -359,10 +363,11 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
                     "torch_rng": torch.get_rng_state(), **state}, buf)
         atomic_write_bytes(ckpt_path, buf.getvalue())
 
+    stop_at = min(cfg.steps, state["step"] + cfg.max_steps_per_run) if cfg.max_steps_per_run > 0 else cfg.steps
     bar = tqdm(total=cfg.steps, initial=state["step"], desc="train-decoder", disable=not cfg.progress)
     running: list[float] = []
     metrics: dict[str, Any] = history[-1] if history else {}
-    while state["step"] < cfg.steps:
+    while state["step"] < stop_at:
         for bi, batch in enumerate(_batches(store, split["train"], cfg, state["epoch"])):
             if bi < state["batch_in_epoch"]:
                 continue  # resume: these batches were consumed before the checkpoint
@@ -391,14 +396,17 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
                 atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in history))
                 bar.write(f"step {metrics['step']}: val_loss {metrics['val_loss']:.4f} spearman "
                           f"{metrics['spearman']:.3f} auroc {metrics['auroc_event_vs_static']:.3f}")
-            if state["step"] % cfg.checkpoint_every == 0 or last:
+            if state["step"] % cfg.checkpoint_every == 0 or last or state["step"] >= stop_at:
                 checkpoint()
-            if last:
+            if last or state["step"] >= stop_at:
                 break
         else:
             state["epoch"] += 1
             state["batch_in_epoch"] = 0
     bar.close()
+    if state["step"] < cfg.steps:
+        log.info("%s: stopped at step %d of %d (max_steps_per_run); rerun to continue", out, state["step"], cfg.steps)
+        return {**metrics, "step": state["step"], "complete": False}
 
     manifest_path = Path(cfg.events_dir) / "manifest.json"
     metadata = {"score_scale": scale, "loss": cfg.loss, "steps": state["step"], "seed": cfg.seed,
