@@ -155,18 +155,24 @@ def _read_mcap(path: Path, topics: set[str]) -> Log:
             if not chunks_ok and not out:
                 raise LogError(str(path), f"not a readable MCAP file ({type(err).__name__}: {err})") from err
             # A truncated file ends mid-record: keep every complete chunk read so far.
-            loss = {"kind": "truncated", "bytes_total": size, "bytes_lost": max(0, size - last_good_offset),
+            loss = {"kind": "truncated", "bytes_in_file": size, "bytes_unusable": max(0, size - last_good_offset),
                     "chunks_recovered": chunks_ok, "corrupt_chunks": bad_chunks,
-                    "detail": f"{type(err).__name__}: {err}"}
+                    "messages_recovered": len(out), "last_log_time_s": _last_time(out),
+                    "detail": f"file ends inside a record ({type(err).__name__} {err})".strip()}
             return Log(str(path), out, _types(out, channels, schemas), metadata, loss)
     loss = None
     if bad_chunks:
-        loss = {"kind": "corrupt_chunks", "bytes_total": size, "chunks_recovered": chunks_ok,
-                "corrupt_chunks": bad_chunks}
+        loss = {"kind": "corrupt_chunks", "bytes_in_file": size, "chunks_recovered": chunks_ok,
+                "corrupt_chunks": bad_chunks, "messages_recovered": len(out)}
     elif not complete:
-        loss = {"kind": "truncated", "bytes_total": size, "bytes_lost": 0, "chunks_recovered": chunks_ok,
-                "corrupt_chunks": [], "detail": "no data end record"}
+        loss = {"kind": "truncated", "bytes_in_file": size, "bytes_unusable": 0, "chunks_recovered": chunks_ok,
+                "corrupt_chunks": [], "messages_recovered": len(out), "last_log_time_s": _last_time(out),
+                "detail": "no data end record"}
     return Log(str(path), out, _types(out, channels, schemas), metadata, loss)
+
+
+def _last_time(out: list[RawMessage]) -> float:
+    return max((m.log_time_ns for m in out), default=0) * 1e-9
 
 
 def _types(out: list[RawMessage], channels: dict, schemas: dict) -> dict[str, str]:
@@ -195,7 +201,7 @@ def _read_rosbags(path: Path, topics: set[str]) -> Log:
                 out.append(RawMessage(conn.topic, conn.msgtype, log_time, msg))
             metadata = _rosbag2_metadata(path)
     except AnyReaderError as err:
-        raise LogError(str(path), f"cannot read the log: {err}") from err
+        raise LogError(str(path), f"cannot read the log: {str(err).splitlines()[0]}") from err
     return Log(str(path), out, types, metadata)
 
 

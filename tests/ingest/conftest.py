@@ -38,6 +38,12 @@ def cfg_for(tmp_path):
     return make
 
 
-def leftovers(out: Path) -> list[str]:
-    """The output folder and any temporary siblings of it (what a failed import must not leave)."""
-    return sorted(p.name for p in out.parent.iterdir() if p.name == out.name or p.name.startswith(f".{out.name}.tmp"))
+@pytest.fixture
+def leftovers():
+    """leftovers(out) -> the output folder and its temporary siblings (what a failed import must not leave)."""
+
+    def find(out: Path) -> list[str]:
+        return sorted(p.name for p in out.parent.iterdir()
+                      if p.name == out.name or p.name.startswith(f".{out.name}.tmp"))
+
+    return find
