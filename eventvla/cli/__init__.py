@@ -30,7 +30,7 @@ def _root() -> None:
 
 
 for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
-    if _module != "common":
+    if _module not in ("common", "__main__"):
         importlib.import_module(f"{__name__}.{_module}").register(app)
 
 

@@ -1,0 +1,3 @@
+defaults:
+  - _schema
+  - _self_

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# The embedded pipeline, end to end, as the CLI calls a user would type:
+#   sim logs -> LeRobot dataset -> (cached) tiny base policy -> LoRA fine-tune -> event pairs
+#   -> event decoder -> P90 thresholds -> TorchScript bundle -> closed-loop benchmark -> report.
+#
+# Usage: pipelines/embedded.sh [PRESET] [RUN_DIR]      (PRESET: smoke | default; see pipelines/presets/)
+#
+# Each stage is skipped when its output carries its completion marker, so a rerun finishes only
+# what is missing and an interrupted run resumes (the stages themselves resume from checkpoints).
+# The base policy, which stands in for pi05's pretraining, is built once per machine under
+# ~/.cache/eventvla/base/<hash of its configs> and reused, the way a downloaded checkpoint would be.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PRESET=${1:-default}
+RUN=${2:-runs/$PRESET}
+[[ -f pipelines/presets/$PRESET.sh ]] || { echo "unknown preset '$PRESET' (pipelines/presets/*.sh)" >&2; exit 2; }
+# shellcheck source=/dev/null
+source "pipelines/presets/$PRESET.sh"
+EV=${EVENTVLA:-.venv/bin/eventvla}
+export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+mkdir -p "$RUN/logs"
+TIMINGS="$RUN/timings.tsv"
+
+# stage NAME MARKER CMD...: runs CMD unless MARKER exists; logs to $RUN/logs/NAME.log, times to timings.tsv.
+stage() {
+  local name=$1 marker=$2; shift 2
+  if [[ -e "$marker" ]]; then
+    echo "[$name] done already ($marker)"
+    return
+  fi
+  echo "[$name] $*"
+  local start=$SECONDS
+  "$@" 2>&1 | tee "$RUN/logs/$name.log"
+  printf '%s\t%d\n' "$name" $((SECONDS - start)) >> "$TIMINGS"
+}
+
+# --- the base policy (cached by the hash of the configs that produce it) -----------------------
+base_key=$( { $EV sim record --print-config "${BASE_RECORD[@]}" output_dir=@;
+              $EV import-logs --print-config "${IMPORT[@]}" output_dir=@;
+              $EV train-base --print-config "${TRAIN_BASE[@]}" dataset_root=@ output_dir=@; } | sha256sum | cut -c1-16)
+BASE=${EVENTVLA_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/eventvla}/base/$base_key
+mkdir -p "$BASE"
+stage base-record "$BASE/logs/_SUCCESS" $EV sim record "${BASE_RECORD[@]}" output_dir="$BASE/logs"
+stage base-import "$BASE/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$BASE/logs]" output_dir="$BASE/dataset"
+stage train-base "$BASE/train/_SUCCESS" $EV train-base "${TRAIN_BASE[@]}" dataset_root="$BASE/dataset" output_dir="$BASE/train"
+ln -sfn "$BASE/train/final" "$RUN/base"
+
+# --- the method on this run's demonstrations ---------------------------------------------------
+stage record "$RUN/sim_logs/_SUCCESS" $EV sim record "${RECORD[@]}" output_dir="$RUN/sim_logs"
+stage import "$RUN/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$RUN/sim_logs]" output_dir="$RUN/dataset"
+stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${FINETUNE[@]}" dataset_root="$RUN/dataset" \
+  init_from="$RUN/base" output_dir="$RUN/finetune"
+stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" dataset_dir="$RUN/dataset" \
+  checkpoint="$RUN/finetune/final" output_dir="$RUN/events"
+stage train-decoder "$RUN/decoder/_SUCCESS" $EV train-decoder "${DECODER[@]}" events_dir="$RUN/events" \
+  output_dir="$RUN/decoder"
+stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate "${CALIBRATE[@]}" decoder_dir="$RUN/decoder" \
+  events_dir="$RUN/events" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
+stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$RUN/finetune/final" decoder_dir="$RUN/decoder" \
+  thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
+stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCHMARK[@]}" bundle="$RUN/bundle" \
+  policy="$RUN/finetune/final" output_dir="$RUN/benchmark"
+# The report is cheap and always rebuilt from whatever the stages left.
+$EV report run_dir="$RUN"
