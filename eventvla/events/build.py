@@ -207,6 +207,11 @@ def _literal_chunks(policy, frames, actions, episode: int, cfg: BuildEventsConfi
         per_frame.setdefault(int(f), zc)
     anchors = np.unique(lit.anchor_frame)
     frames_idx = np.arange(len(frames))
+    # Frames T-d+1 .. T-1 are in no pair (k stops at H - d) but are stored like every frame.
+    unused = [int(f) for f in frames_idx if int(f) not in per_frame]
+    if unused:
+        encoded = L.CountingEncoder(policy, passes)(L.stack_images([frames[f] for f in unused], policy.cameras))
+        per_frame.update(zip(unused, L.pool_tokens(encoded, cfg.pool), strict=True))
     yield L.EpisodeChunk(frames_idx, np.stack([per_frame[int(f)] for f in frames_idx]), anchors,
                          lit.score.reshape(len(anchors), num_k))
 

@@ -73,3 +73,26 @@ def make_policy(out_dir: Path, dataset_root: Path, chunk_size: int = 12, seed: i
                         tokenizer_max_length=48, device="cpu")
     handle = build_policy(pcfg, meta.features, stats, seed=seed, device="cpu")
     return save_policy(handle, out_dir)
+
+
+H, D = 12, 3
+#: Episode lengths of the shared tiny dataset: three labelled episodes and one shorter than H.
+LENGTHS = (16, 19, 14, 9)
+
+
+_SHARED: dict[str, Path] = {}
+
+
+def shared_dataset(tmp_path_factory) -> Path:
+    """The tiny dataset, built once per test session (test modules wrap it in their own fixtures)."""
+    if "dataset" not in _SHARED:
+        _SHARED["dataset"] = make_dataset(tmp_path_factory.mktemp("events") / "dataset", lengths=LENGTHS)
+    return _SHARED["dataset"]
+
+
+def shared_checkpoint(tmp_path_factory) -> Path:
+    """A tiny random policy with H = 12 for the shared dataset, saved once per test session."""
+    if "checkpoint" not in _SHARED:
+        _SHARED["checkpoint"] = make_policy(tmp_path_factory.mktemp("events") / "policy",
+                                            shared_dataset(tmp_path_factory), chunk_size=H)
+    return _SHARED["checkpoint"]
