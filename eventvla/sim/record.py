@@ -134,7 +134,7 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     import cv2
 
     from eventvla.sim.teleop import ScriptedTeleop
-    from eventvla.sim.world import JOINT_NAMES, World, WorldConfig
+    from eventvla.sim.world import JOINT_NAMES, WorldConfig
 
     wcfg = WorldConfig(task=job.task, condition=job.condition, image_size=cfg.image_size, seed=job.seed,
                        layout=cfg.layout, time_limit_s=cfg.time_limit_s)
@@ -151,35 +151,50 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
         return Message(topic, ns(t), ns(t) + _jitter(rng, cfg.stamp_jitter_ms), names=JOINT_NAMES,
                        position=tuple(float(x) for x in pos), velocity=tuple(float(x) for x in vel))
 
-    with World(wcfg) as world:
-        obs = world.reset()
-        teleop = ScriptedTeleop(world, reaction_delay_s=cfg.reaction_delay_s, seed=job.seed)
-        info["instruction"] = obs.instruction
-        msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
-        n_events, last_cmd = 0, None
-        while True:
-            for cam, img in obs.images.items():
-                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), encode)
-                assert ok
-                msgs.append(Message(f"/camera/{cam}/compressed", ns(obs.t), ns(obs.t) + _jitter(rng, cfg.stamp_jitter_ms),
-                                    frame_id=f"{cam}_camera", data=buf.tobytes()))
-            for t, pos, vel in world.joint_samples:
-                msgs.append(joints("/joint_states", t, pos, vel))
-            for p in world.perturbations[n_events:]:
-                msgs.append(Message("/sim/perturbation", ns(p.t), text=json.dumps(p.to_json(), sort_keys=True)))
-            n_events = len(world.perturbations)
-            if world.done:
-                break
-            action = teleop.act(obs)
-            cmd_vel = np.zeros(4) if last_cmd is None else (action - last_cmd) * 30.0
-            msgs.append(joints("/teleop/command", obs.t, action, cmd_vel))
-            last_cmd = action
-            obs = world.step(action)
-        summary = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
-                   "duration_s": round(world.t, 4), "stages": world.stages(), "stage_times": world.stage_times(),
-                   "obstacle_contact": world.obstacle_contact,
-                   "perturbations": [p.to_json() for p in world.perturbations]}
+    world = _world(wcfg)
+    obs = world.reset(wcfg)
+    teleop = ScriptedTeleop(world, reaction_delay_s=cfg.reaction_delay_s, seed=job.seed)
+    info["instruction"] = obs.instruction
+    msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
+    n_events, last_cmd = 0, None
+    while True:
+        for cam, img in obs.images.items():
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), encode)
+            assert ok
+            msgs.append(Message(f"/camera/{cam}/compressed", ns(obs.t), ns(obs.t) + _jitter(rng, cfg.stamp_jitter_ms),
+                                frame_id=f"{cam}_camera", data=buf.tobytes()))
+        for t, pos, vel in world.joint_samples:
+            msgs.append(joints("/joint_states", t, pos, vel))
+        for p in world.perturbations[n_events:]:
+            msgs.append(Message("/sim/perturbation", ns(p.t), text=json.dumps(p.to_json(), sort_keys=True)))
+        n_events = len(world.perturbations)
+        if world.done:
+            break
+        action = teleop.act(obs)
+        cmd_vel = np.zeros(4) if last_cmd is None else (action - last_cmd) * 30.0
+        msgs.append(joints("/teleop/command", obs.t, action, cmd_vel))
+        last_cmd = action
+        obs = world.step(action)
+    summary = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
+               "duration_s": round(world.t, 4), "stages": world.stages(), "stage_times": world.stage_times(),
+               "obstacle_contact": world.obstacle_contact,
+               "perturbations": [p.to_json() for p in world.perturbations]}
     return msgs, summary
+
+
+_WORLDS: dict[int, object] = {}
+
+
+def _world(wcfg):
+    """One World per image size and process, reset for every episode (building one costs ~0.3 s)."""
+    from eventvla.sim.world import World
+
+    if wcfg.image_size not in _WORLDS:
+        import atexit
+
+        _WORLDS[wcfg.image_size] = world = World(wcfg)
+        atexit.register(world.close)
+    return _WORLDS[wcfg.image_size]
 
 
 def record_job(cfg: RecordConfig, job: Job) -> dict:

@@ -51,7 +51,8 @@ def scene_xml(image_size: int = 128) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{1.0 / PHYSICS_HZ:.8f}" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <!-- No shadows, no multisampling, coarse tessellation: about 0.7 ms per 128x128 view on Mesa. -->
+    <quality shadowsize="0" offsamples="0" numslices="10" numstacks="4" numquads="1"/>
     <global offwidth="{size}" offheight="{size}"/>
     <headlight ambient=".45 .45 .45" diffuse=".6 .6 .6" specular=".1 .1 .1"/>
   </visual>

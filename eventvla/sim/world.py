@@ -137,8 +137,19 @@ class World:
         self.steps = 0
 
     # ------------------------------------------------------------------ episode
-    def reset(self) -> Observation:
-        """Draws the layout from the seed, places everything and returns the first observation."""
+    def reset(self, cfg: WorldConfig | None = None) -> Observation:
+        """Draws the layout from the seed, places everything and returns the first observation.
+
+        Args:
+            cfg: Start a new episode of another task, condition or seed in the same world (same
+                ``image_size`` and ``render``): cheaper than building a new World.
+        """
+        if cfg is not None:
+            if (cfg.image_size, cfg.render) != (self.cfg.image_size, self.cfg.render):
+                raise ValueError(f"reset(cfg): image_size/render {cfg.image_size}/{cfg.render} differ from the "
+                                 f"world's {self.cfg.image_size}/{self.cfg.render}; build a new World")
+            self.cfg = cfg
+            self.instruction = INSTRUCTIONS[cfg.task]
         mj, m, d = self._mj, self.model, self.data
         rng = np.random.default_rng([self.cfg.seed, TASKS.index(self.cfg.task), CONDITIONS.index(self.cfg.condition)])
         self.layout = layout = sample_layout(rng, self.cfg.task, self.cfg.condition, self.cfg.layout)

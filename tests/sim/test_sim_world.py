@@ -95,3 +95,24 @@ def test_static_obstacle_stays_and_plate_never_moves_in_static_conditions(teleop
     w, _, _ = teleop_episode("moving_target", "static", 4)
     assert w.perturbations == []
     np.testing.assert_allclose(w.plate_pos()[:2], w.layout.plate_xy)
+
+
+def test_reset_with_a_new_config_equals_a_fresh_world(teleop_episode):
+    from eventvla.sim.teleop import ScriptedTeleop
+
+    def roll(world, cfg):
+        obs = world.reset(cfg)
+        teleop = ScriptedTeleop(world, seed=cfg.seed)
+        for _ in range(90):
+            obs = world.step(teleop.act(obs))
+        return obs
+
+    first, second = (WorldConfig(task="moving_target", condition="dynamic", seed=s, image_size=32) for s in (1, 2))
+    with World(first) as reused, World(second) as fresh:
+        roll(reused, first)
+        a, b = roll(reused, second), roll(fresh, second)
+        np.testing.assert_array_equal(a.state, b.state)
+        np.testing.assert_array_equal(a.images["front"], b.images["front"])
+        assert [p.t for p in reused.perturbations] == [p.t for p in fresh.perturbations]
+        with pytest.raises(ValueError, match="image_size"):
+            reused.reset(WorldConfig(image_size=64))
