@@ -99,6 +99,9 @@ class TopicMap:
         image_size: ``[height, width]`` every camera is resized to.
         grid_phase: The grid starts this fraction of a period after the latest first stamp, so that
             stamp jitter below half a period never makes a 30 Hz stream skip or repeat a sample.
+        stamp_reorder_s: Header stamps of a stream may step back by up to this much (stamp jitter
+            of a fast stream, e.g. 100 Hz joint states with a few ms of jitter): such samples are
+            sorted by stamp. A larger step back is an error ("stamps go backwards").
         cameras: Camera name -> spec (feature ``observation.images.<name>``, stamps ``stamp.<name>``).
         state: ``observation.state`` (stamps ``stamp.state``).
         action: ``action`` (stamps ``stamp.action``).
@@ -111,6 +114,7 @@ class TopicMap:
     fps: int = 30
     image_size: list[int] = field(default_factory=lambda: [64, 64])
     grid_phase: float = 0.5
+    stamp_reorder_s: float = 0.01
     cameras: dict[str, CameraSpec] = field(default_factory=dict)
     state: VectorSpec = field(default_factory=VectorSpec)
     action: VectorSpec = field(default_factory=VectorSpec)

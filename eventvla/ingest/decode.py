@@ -133,18 +133,24 @@ def _file_info(path: Path, cfg: ImportConfig, metadata: dict) -> dict[str, str]:
     return info
 
 
-def _stamps(path, i, topic, msgs) -> tuple[np.ndarray, int]:
-    """Header stamps (s), log time where a stamp is zero; raises if they go backwards."""
+def _stamps(path, i, topic, msgs, reorder_s: float) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Header stamps (s), log time where a stamp is zero, in stamp order.
+
+    Returns ``(stamps, order, zero_count, reordered_count)``; stamps that step back by at most
+    ``reorder_s`` (jitter of a fast stream) are sorted, a larger step back is an error.
+    """
     header = np.array([M.header_stamp_s(m.msg) for m in msgs])
     log_s = np.array([m.log_time_ns * 1e-9 for m in msgs])
     zero = header == 0.0
     stamps = np.where(zero, log_s, header)
-    back = np.flatnonzero(np.diff(stamps) < 0)
+    running_max = np.maximum.accumulate(stamps)
+    back = np.flatnonzero(running_max - stamps > reorder_s)
     if len(back):
-        j = int(back[0]) + 1
-        raise LogError(str(path), f"topic {topic}: stamps go backwards at message {j} "
-                       f"({stamps[j]:.6f} s after {stamps[j - 1]:.6f} s)", i)
-    return stamps, int(zero.sum())
+        j = int(back[0])
+        raise LogError(str(path), f"topic {topic}: stamps go backwards at message {j} ({stamps[j]:.6f} s after "
+                       f"{running_max[j]:.6f} s; more than topic_map.stamp_reorder_s={reorder_s})", i)
+    order = np.argsort(stamps, kind="stable")
+    return stamps[order], order, int(zero.sum()), int((stamps < running_max).sum())
 
 
 def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Episode:
@@ -163,12 +169,13 @@ def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Ep
     if info["condition"] not in CONDITIONS:
         raise LogError(str(path), f"condition {info['condition']!r}, expected one of {CONDITIONS}", i)
 
-    stamps, samples, zero_stamps, sizes = {}, {}, {}, tuple(tm.image_size)
+    stamps, samples, zero_stamps, reordered, sizes = {}, {}, {}, {}, tuple(tm.image_size)
     for name, topic in streams.items():
         msgs = window.get(topic, [])
         if not msgs:
             raise LogError(str(path), f"missing topic {topic}: no messages in this episode", i)
-        stamps[name], zero_stamps[name] = _stamps(path, i, topic, msgs)
+        stamps[name], order, zero_stamps[name], reordered[name] = _stamps(path, i, topic, msgs, tm.stamp_reorder_s)
+        msgs = [msgs[j] for j in order]
         if name in tm.cameras:
             first = M.image_signature(msgs[0].msg, msgs[0].msgtype)
             for j, m in enumerate(msgs):
@@ -224,6 +231,7 @@ def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Ep
         "log_episode": i, "frames_grid": len(grid), "frames_kept": int(len(keep)),
         "frames_dropped": int(len(grid) - len(keep)), "missing_per_stream": missing,
         "zero_stamps_fallback": {k: v for k, v in zero_stamps.items() if v},
+        "stamps_reordered": {k: v for k, v in reordered.items() if v},
         "latency": {name: {**latency_stats(held[name][1][keep]), **_transport(window[streams[name]])}
                     for name in streams},
         "events_after_last_frame": {k: v for k, v in lost_events.items() if v},

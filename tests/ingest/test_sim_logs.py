@@ -1,0 +1,56 @@
+"""Logs recorded by the real sim world (``eventvla.sim.record``) import with the sim preset; the MCAP
+and the ROS 1 bag of the same episode give identical frames; values match the log."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eventvla.ingest import import_logs
+from eventvla.ingest.decode import decode_log
+from eventvla.ingest.readers import read_log
+
+
+@pytest.fixture(scope="module")
+def sim_logs(tmp_path_factory):
+    from eventvla.sim.record import EpisodeCounts, RecordConfig, record
+
+    out = tmp_path_factory.mktemp("sim") / "logs"
+    record(RecordConfig(output_dir=str(out), task="pick_place", condition="all", episodes=EpisodeCounts(1, 1),
+                        format="both", image_size=64, workers=1, time_limit_s=3.0))
+    return out
+
+
+def test_sim_recorded_logs_import_with_the_sim_preset(sim_logs, cfg_for, tmp_path):
+    mcaps = sorted(sim_logs.rglob("*.mcap"))
+    assert len(mcaps) == 2
+    report = import_logs(cfg_for(mcaps))
+    assert report.exit_code == 0 and report.episodes == 2 and report.frames_dropped == 0
+    infos = [json.loads(line) for line in (tmp_path / "dataset" / "meta" / "eventvla_episodes.jsonl").open()]
+    assert sorted(i["condition"] for i in infos) == ["dynamic", "static"]
+    assert {i["task"] for i in infos} == {"pick_place"} and all(i["instruction"] for i in infos)
+    for info, path in zip(infos, mcaps, strict=True):
+        log = read_log(path, {"/sim/perturbation", "/joint_states"})
+        events = [m for m in log.messages if m.topic == "/sim/perturbation"]
+        assert len(info["perturbation_frames"]) == len(events)  # static: none; dynamic: each one on a frame
+        grid0 = info["summary"]["grid_start_s"]
+        for frame, m in zip(info["perturbation_frames"], events, strict=True):
+            t = m.log_time_ns * 1e-9
+            assert grid0 + (frame - 1) / 30 < t <= grid0 + frame / 30 + 1e-9
+
+
+def test_sim_mcap_and_bag_of_one_episode_give_identical_frames_matching_the_log(sim_logs, cfg_for):
+    stem = sorted(sim_logs.rglob("*.mcap"))[0].with_suffix("")
+    cfg = cfg_for([stem.with_suffix(".mcap")])
+    a = decode_log(stem.with_suffix(".mcap"), cfg).episodes[0]
+    b = decode_log(stem.with_suffix(".bag"), cfg).episodes[0]
+    assert a.frames.keys() == b.frames.keys() and a.num_frames > 60
+    for key in a.frames:
+        np.testing.assert_array_equal(a.frames[key], b.frames[key], err_msg=key)
+    # every state row is the /joint_states sample whose stamp the row records
+    from eventvla.ingest.messages import header_stamp_s
+
+    log = read_log(stem.with_suffix(".mcap"), {"/joint_states"})
+    by_stamp = {header_stamp_s(m.msg): np.asarray(m.msg.position, np.float32) for m in log.messages}
+    for row, stamp in zip(a.frames["observation.state"], a.frames["stamp.state"][:, 0], strict=True):
+        np.testing.assert_array_equal(row, by_stamp[float(stamp)])
