@@ -1,0 +1,128 @@
+"""``eventvla replay``, ``eventvla benchmark``, ``eventvla replay-log``: the policy and the bundle in the
+MuJoCo world (closed loop, simulated inference delay) and on recorded episodes (open loop).
+
+Usage:
+    eventvla replay --bundle runs/sim/bundle --policy runs/sim/finetune/final method=event \
+        setting=dynamic_obstacle trials=5 video.enabled=true
+    eventvla benchmark run_dir=runs/sim trials=20 workers=2
+    eventvla replay-log --bundle runs/sim/bundle --dataset runs/sim/dataset episode=41
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from eventvla.cli.common import Overrides, PrintConfig, UserError, execute, register_schema
+
+Bundle = Annotated[str | None, typer.Option("--bundle", "-b", help="Bundle folder (sets bundle_dir; "
+                                            "default <run_dir>/bundle).")]
+Policy = Annotated[str | None, typer.Option("--policy", "-p", help="Fine-tuned policy checkpoint (sets policy_dir; "
+                                            "default <run_dir>/finetune/final).")]
+Output = Annotated[Path | None, typer.Option("--output", "-o", help="Output directory (sets output_dir).")]
+
+
+def _extra(**opts: object) -> list[str]:
+    return [f"{key}={value}" for key, value in opts.items() if value is not None]
+
+
+def _guarded(fn):
+    """Bad input (a missing bundle, an unknown method, a resumed folder of other parameters) -> UserError."""
+    def wrapped(cfg):
+        try:
+            return fn(cfg)
+        except (ValueError, FileNotFoundError, FileExistsError) as err:
+            raise UserError(str(err)) from err
+    return wrapped
+
+
+def _pct(cell: dict, stage: str) -> str:
+    return f"{cell[stage]['success']}/{cell['trials']}"
+
+
+def register(app: typer.Typer) -> None:
+    register_schema("replay", "eventvla.sim.replay:ReplayConfig", argv=("replay",))
+    register_schema("benchmark", "eventvla.sim.benchmark:BenchmarkConfig", argv=("benchmark",))
+    register_schema("replay_log", "eventvla.sim.openloop:ReplayLogConfig", argv=("replay-log",))
+
+    @app.command("replay")
+    def replay(bundle: Bundle = None, policy: Policy = None, output: Output = None,
+               print_config: PrintConfig = False, overrides: Overrides = None) -> None:
+        """Closed-loop replay: N seeded trials of one method in one setting, in simulated time.
+
+        The policy runs at the simulated inference delay d (the world keeps moving while it "thinks"),
+        the bundle's estimator at its rate, the world's perturbation protocol reacts to the robot.
+        Writes trials/<method>/<setting>/trial_<i>.json (stages, accounting, actions, smoothness),
+        summary.json and, with video.enabled=true, videos/...mp4 (scene camera + event-score strip).
+        Keys: method=sync|dynamicvla|rtc|gap0|gap5|gap25|gap45|event,
+        setting=static_obstacle|dynamic_obstacle|moving_target, trials=N seed=S time_limit_s=12
+        delay_steps=D. A rerun skips finished trials.
+        """
+        from eventvla.sim.replay import ReplayConfig
+        from eventvla.sim.replay import replay as run
+
+        def report(cfg: ReplayConfig) -> None:
+            s = _guarded(run)(cfg)
+            typer.echo(f"{cfg.method} / {cfg.setting}: " + ", ".join(
+                f"{st} {_pct(s, st)}" for st in ("pick", "avoid", "place", "full"))
+                + f"; {s['inferences']:.1f} inferences, {s['events']:.1f} events per trial")
+            typer.echo(f"summary: {Path(cfg.output_dir) / 'summary.json'}")
+
+        execute("replay", ReplayConfig, report, overrides, print_config,
+                extra=_extra(bundle_dir=bundle, policy_dir=policy, output_dir=output))
+
+    @app.command("benchmark")
+    def benchmark(bundle: Bundle = None, policy: Policy = None, output: Output = None,
+                  print_config: PrintConfig = False, overrides: Overrides = None) -> None:
+        """The paper's comparison in simulation: every method x setting x trial (resumable, parallel).
+
+        Writes table2.csv|md (Task 1 stage-wise and full-task success, static and dynamic obstacle),
+        task2.csv|md (moving target), smoothness.csv|md (jerk, transition jumps, executed actions per
+        chunk), results.json, figures/aggregate.png and figures/execution_horizon.png. Keys:
+        methods=[event,sync,...] settings=[...] trials=20 workers=2 seed=S time_limit_s=12. Same
+        seeds give the same tables on any machine (simulated time). Example:
+        eventvla benchmark run_dir=runs/sim methods=[event,gap5] settings=[dynamic_obstacle] trials=4
+        """
+        from eventvla.sim.benchmark import BenchmarkConfig
+        from eventvla.sim.benchmark import benchmark as run
+
+        def report(cfg: BenchmarkConfig) -> None:
+            results = _guarded(run)(cfg)
+            out = Path(cfg.output_dir)
+            for name in ("table2", "task2"):
+                if (out / f"{name}.md").is_file():
+                    typer.echo((out / f"{name}.md").read_text())
+            typer.echo(f"results: {out / 'results.json'} ({len(results['methods'])} methods x "
+                       f"{len(results['settings'])} settings x {results['trials']} trials)")
+
+        execute("benchmark", BenchmarkConfig, report, overrides, print_config,
+                extra=_extra(bundle_dir=bundle, policy_dir=policy, output_dir=output))
+
+    @app.command("replay-log")
+    def replay_log(bundle: Bundle = None,
+                   dataset: Annotated[str | None, typer.Option("--dataset", "-d", help="LeRobot dataset folder "
+                                                               "(sets dataset).")] = None,
+                   output: Output = None, print_config: PrintConfig = False, overrides: Overrides = None) -> None:
+        """Open-loop replay of a recorded episode through the bundle: where the estimator fires.
+
+        Plays a dataset episode back unchanged and runs the event scheduler on it (estimator at its
+        rate, two consecutive scores over the task's threshold -> trigger). Writes
+        episode_<i>.json (scores, triggers, perturbations and each one's detection delay) and
+        episode_<i>.png (score, threshold, trigger and perturbation marks). Keys: episode=I
+        (default: the first dynamic one), threshold_task=pick_place. Example:
+        eventvla replay-log run_dir=runs/sim episode=41
+        """
+        from eventvla.sim.openloop import ReplayLogConfig
+        from eventvla.sim.openloop import replay_log as run
+
+        def report(cfg: ReplayLogConfig) -> None:
+            doc = _guarded(run)(cfg)
+            typer.echo(f"episode {doc['episode']}: {len(doc['triggers'])} triggers, {doc['detected']}/"
+                       f"{len(doc['perturbations'])} perturbations detected within {cfg.match_window_s} s, "
+                       f"{doc['unmatched_triggers']} unmatched triggers")
+            typer.echo(f"wrote {Path(cfg.output_dir)}/episode_{doc['episode']:06d}.json|png")
+
+        execute("replay_log", ReplayLogConfig, report, overrides, print_config,
+                extra=_extra(bundle_dir=bundle, dataset=dataset, output_dir=output))

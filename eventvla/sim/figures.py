@@ -1,0 +1,109 @@
+"""Figures of the closed-loop benchmark and of the open-loop replay (matplotlib, Agg, PNG).
+
+* :func:`aggregate_bars`: the aggregate stacked bar: per method, the full-task success of each
+  setting stacked (0..100 % per setting), as in the paper's aggregate figure.
+* :func:`execution_horizon`: executed actions per chunk over time, one trial per method (the
+  paper's execution-horizon figure); event-triggered chunks are marked.
+* :func:`score_timeline`: an event-score trace with the threshold line, trigger marks and
+  perturbation marks (the open-loop replay of a recorded episode).
+
+Usage:
+    aggregate_bars(cells, methods, settings, "figures/aggregate.png")
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+SETTING_COLOURS = {"static_obstacle": "#4C72B0", "dynamic_obstacle": "#DD8452", "moving_target": "#55A868"}
+SETTING_LABELS = {"static_obstacle": "Task 1 static obstacle", "dynamic_obstacle": "Task 1 dynamic obstacle",
+                  "moving_target": "Task 2 moving target"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, path: Path | str) -> Path:
+    import io
+
+    from eventvla.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    _plt().close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def aggregate_bars(cells: dict[str, dict[str, dict]], methods: list[str], settings: list[str],
+                   path: Path | str) -> Path:
+    """Stacked full-task success (%) per method, one segment per setting."""
+    from eventvla.sim.replay import METHOD_LABELS
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(methods) + 1.5), 3.6))
+    bottom = [0.0] * len(methods)
+    for s in settings:
+        heights = [100.0 * (cells[m].get(s, {}).get("full", {}).get("rate") or 0.0) for m in methods]
+        ax.bar(range(len(methods)), heights, bottom=bottom, color=SETTING_COLOURS.get(s),
+               label=SETTING_LABELS.get(s, s), edgecolor="white", linewidth=0.5)
+        bottom = [b + h for b, h in zip(bottom, heights, strict=True)]
+    ax.set_xticks(range(len(methods)), [METHOD_LABELS.get(m, m) for m in methods], rotation=30, ha="right")
+    ax.set_ylabel("full-task success (%), stacked")
+    ax.set_ylim(0, 100 * len(settings) * 1.02)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title("Aggregate full-task success", fontsize=9)
+    return _save(fig, path)
+
+
+def execution_horizon(records: dict[str, dict], path: Path | str) -> Path:
+    """Executed actions per chunk against the chunk's arrival time, one panel per method's trial."""
+    from eventvla.sim.replay import METHOD_LABELS
+
+    plt = _plt()
+    n = len(records)
+    fig, axes = plt.subplots(n, 1, figsize=(6.5, 1.1 * n + 0.8), sharex=True, squeeze=False)
+    for ax, (method, rec) in zip(axes[:, 0], records.items(), strict=True):
+        hz = rec["scheduler"]["control_hz"]
+        chunks = [c for c in rec["chunks"] if c["arrival_tick"] is not None]
+        xs = [c["arrival_tick"] / hz for c in chunks]
+        ys = [c["executed"] for c in chunks]
+        ax.step(xs, ys, where="post", color="#333333", linewidth=1)
+        ev = [(x, y) for x, y, c in zip(xs, ys, chunks, strict=True) if c["cause"] == "event"]
+        if ev:
+            ax.scatter(*zip(*ev, strict=True), color="#D62728", s=10, zorder=3, label="event")
+        for p in rec["perturbations"]:
+            ax.axvline(p["t"], color="#FF9F1C", linewidth=0.8, alpha=0.8)
+        ax.set_ylabel(METHOD_LABELS.get(method, method), rotation=0, ha="right", va="center", fontsize=7)
+        ax.set_ylim(0, max([rec["scheduler"]["horizon"], *ys]) + 2)
+        ax.tick_params(labelsize=7)
+    axes[-1, 0].set_xlabel("time (s): chunk arrival; orange = perturbation, red = event-triggered chunk")
+    first = next(iter(records.values()))
+    fig.suptitle(f"Executed actions per chunk ({first['setting']}, trial {first['trial']})", fontsize=9)
+    return _save(fig, path)
+
+
+def score_timeline(times_s: list[float], scores: list[float], threshold: float | None,
+                   triggers_s: list[float], perturbations_s: list[float], path: Path | str,
+                   title: str = "") -> Path:
+    """Event score over time with the threshold, trigger marks (red) and perturbation marks (orange)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 2.8))
+    ax.plot(times_s, scores, color="#1F77B4", linewidth=1, marker=".", markersize=2, label="event score")
+    if threshold is not None:
+        ax.axhline(threshold, color="#BCBD22", linestyle="--", linewidth=1, label=f"threshold {threshold:.3g}")
+    for i, t in enumerate(triggers_s):
+        ax.axvline(t, color="#D62728", linewidth=1, label="trigger" if i == 0 else None)
+    for i, t in enumerate(perturbations_s):
+        ax.axvline(t, color="#FF9F1C", linewidth=2, alpha=0.6, label="perturbation" if i == 0 else None)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("score")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(title, fontsize=9)
+    return _save(fig, path)

@@ -1,0 +1,146 @@
+"""Closed-loop replay with tiny artifacts (random-init tiny policy, random-init decoder, exported
+bundle) in the real MuJoCo world, the mp4 overlay, resume, the CLI, and the open-loop replay of a
+real LeRobot dataset episode."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from replay_fixtures import run_dir  # noqa: F401  (session fixture)
+from typer.testing import CliRunner
+
+from eventvla.cli import app
+from eventvla.sim.openloop import ReplayLogConfig, replay_log
+from eventvla.sim.replay import METHODS, ReplayConfig, Replayer, replay, smoothness, trial_path
+
+
+def bundle_with_threshold(run_dir, tmp_path, value):  # noqa: F811
+    """A copy of the bundle whose pick_place threshold is ``value`` (bundle.json is where it is read)."""
+    out = tmp_path / f"bundle_thr{value:g}"
+    shutil.copytree(run_dir / "bundle", out)
+    meta = json.loads((out / "bundle.json").read_text())
+    meta["thresholds"]["tasks"] = {t: value for t in meta["thresholds"]["tasks"]}
+    (out / "bundle.json").write_text(json.dumps(meta))
+    return out
+
+
+def replay_cfg(run_dir, out, **kw):  # noqa: F811
+    base = dict(bundle_dir=str(run_dir / "bundle"), policy_dir=str(run_dir / "finetune/final"), output_dir=str(out),
+                method="event", setting="dynamic_obstacle", trials=1, time_limit_s=2.0)
+    return ReplayConfig(**{**base, **kw})
+
+
+def test_event_replay_is_driven_by_the_bundle_and_records_outcomes(run_dir, tmp_path):  # noqa: F811
+    low = bundle_with_threshold(run_dir, tmp_path, 0.0)    # every score exceeds: events fire
+    high = bundle_with_threshold(run_dir, tmp_path, 1e9)   # none does: the gap H - d rules
+    recs = {}
+    for name, bundle in (("low", low), ("high", high)):
+        cfg = replay_cfg(run_dir, tmp_path / name, bundle_dir=str(bundle))
+        summary = replay(cfg)
+        assert summary["trials"] == 1 and set(summary) >= {"pick", "avoid", "place", "full", "events"}
+        recs[name] = json.loads(trial_path(tmp_path / name / "trials", "event", "dynamic_obstacle", 0).read_text())
+        assert (tmp_path / name / "_SUCCESS").is_file() and (tmp_path / name / "config.yaml").is_file()
+    low_rec, high_rec = recs["low"], recs["high"]
+    for rec in (low_rec, high_rec):
+        assert rec["steps"] == 60 and len(rec["actions"]) == 60 and np.isfinite(rec["actions"]).all()
+        assert set(rec["stages"]) == {"pick", "avoid", "place", "full"} and isinstance(rec["perturbations"], list)
+        scores = [s for s in rec["ticks"]["score"] if s is not None]
+        assert len(scores) == rec["accounting"]["estimator_evaluations"] > 0 and min(scores) >= 0
+    # threshold 0: two consecutive evaluations (arrival, arrival + 2) -> an event at gap 2, every chunk
+    events = [c for c in low_rec["chunks"] if c["cause"] == "event"]
+    assert low_rec["threshold"] == 0.0 and len(events) >= 3 and {c["gap_steps"] for c in events} == {2}
+    assert low_rec["accounting"]["causes"]["event"] == len(events)
+    # threshold 1e9: no event; the next inference starts H - d = 45 actions after the arrival
+    assert "event" not in high_rec["accounting"]["causes"]
+    assert [c["gap_steps"] for c in high_rec["chunks"] if c["cause"] == "gap"] == [45]
+    # same policy and seed: the first chunk is the same in both, what the bundle decides differs
+    assert low_rec["actions"][:7] == high_rec["actions"][:7] and low_rec["chunks"] != high_rec["chunks"]
+
+
+def test_trial_video_has_one_frame_per_step_with_the_strip(run_dir, tmp_path):  # noqa: F811
+    import av
+
+    from eventvla.sim.replay import VideoOptions
+
+    rep = Replayer(run_dir / "bundle", run_dir / "finetune/final")
+    path = tmp_path / "t.mp4"
+    rec = rep.run_trial("gap5", "moving_target", trial=1, seed=4, time_limit_s=1.0,
+                        video=VideoOptions(enabled=True, size=96, strip_px=32), video_path=path)
+    with av.open(str(path)) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == rec["steps"] == 30 and frames[0].shape == (128, 96, 3)
+    assert rec["scheduler"]["gap_steps"] == 5 and rec["threshold"] is None and rec["seed"] == 5
+    assert rec["task"] == "moving_target" and rec["condition"] == "dynamic"
+
+
+def test_replay_resumes_and_refuses_other_parameters(run_dir, tmp_path):  # noqa: F811
+    cfg = replay_cfg(run_dir, tmp_path / "r", method="sync", setting="static_obstacle", time_limit_s=1.0)
+    replay(cfg)
+    path = trial_path(tmp_path / "r" / "trials", "sync", "static_obstacle", 0)
+    stamp = path.stat().st_mtime_ns
+    replay(cfg)
+    assert path.stat().st_mtime_ns == stamp  # skipped, not recomputed
+    with pytest.raises(ValueError, match="other parameters"):
+        replay(replay_cfg(run_dir, tmp_path / "r", method="sync", setting="static_obstacle", time_limit_s=1.5))
+    rec = json.loads(path.read_text())
+    # synchronous: the robot holds d ticks after each chunk runs out
+    assert rec["accounting"]["initial_wait_ticks"] == 5 and rec["scheduler"]["name"] == "sync"
+
+
+def test_methods_map_to_the_papers_schedulers(run_dir):  # noqa: F811
+    from eventvla.runtime.bundle import load_bundle
+    from eventvla.sim.replay import scheduler_for
+
+    bundle = load_bundle(run_dir / "bundle")
+    got = {m: scheduler_for(bundle, m) for m in METHODS}
+    assert got["rtc"].delay_steps == 8 and got["rtc"].gap_steps == 20 and got["rtc"].execution_horizon == 28
+    assert [got[f"gap{g}"].gap_steps for g in (0, 5, 25, 45)] == [0, 5, 25, 45]
+    assert got["event"].delay_steps == 5 and got["event"].horizon == 50 and got["dynamicvla"].gap_steps == 0
+    assert scheduler_for(bundle, "gap5", delay_steps=7).delay_steps == 7
+    with pytest.raises(ValueError, match="unknown method"):
+        scheduler_for(bundle, "ours")
+
+
+def test_smoothness_of_a_known_trajectory():
+    t = np.arange(10) / 30.0
+    cubic = np.stack([t**3, np.zeros(10), np.zeros(10), np.zeros(10)], axis=1)
+    s = smoothness(cubic)
+    assert s["mean_jerk"] == pytest.approx(6.0, rel=1e-6) and s["max_jerk"] == pytest.approx(6.0, rel=1e-6)
+    assert smoothness(cubic[:3])["mean_jerk"] is None
+
+
+def test_replay_cli_reports_and_rejects_bad_input(run_dir, tmp_path):  # noqa: F811
+    runner = CliRunner()
+    out = tmp_path / "cli"
+    args = ["replay", "--bundle", str(run_dir / "bundle"), "--policy", str(run_dir / "finetune/final"),
+            "--output", str(out), "trials=1", "time_limit_s=0.5", "method=dynamicvla", "setting=moving_target"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "dynamicvla / moving_target: pick" in res.output and (out / "summary.json").is_file()
+    res = runner.invoke(app, [*args[:-2], "method=ours"])
+    assert res.exit_code == 1 and "unknown method 'ours'" in res.output
+    res = runner.invoke(app, ["replay", "--bundle", str(tmp_path / "none"), "--output", str(tmp_path / "x")])
+    assert res.exit_code == 1 and "bundle" in res.output
+
+
+def test_open_loop_replay_of_a_dataset_episode(run_dir, tmp_path):  # noqa: F811
+    from eventvla.policy.synthetic import make_synthetic_dataset
+
+    ds = make_synthetic_dataset(tmp_path / "ds", n_static=1, n_dynamic=1, frames=36, image_size=64, seed=2)
+    pert = json.loads((ds / "meta/eventvla_episodes.jsonl").read_text().splitlines()[1])["perturbation_frames"]
+    docs = {}
+    for value in (0.0, 1e9):
+        cfg = ReplayLogConfig(bundle_dir=str(bundle_with_threshold(run_dir, tmp_path, value)), dataset=str(ds),
+                              threshold_task="pick_place", output_dir=str(tmp_path / f"ol{value:g}"))
+        docs[value] = replay_log(cfg)
+        assert (tmp_path / f"ol{value:g}" / "episode_000001.png").stat().st_size > 1000
+        saved = json.loads((tmp_path / f"ol{value:g}" / "episode_000001.json").read_text())
+        assert saved == json.loads(json.dumps(docs[value]))
+    low, high = docs[0.0], docs[1e9]
+    assert low["episode"] == 1 and low["condition"] == "dynamic" and low["frames"] == 36
+    assert [p["frame"] for p in low["perturbations"]] == pert and low["perturbations"][0]["t"] == pert[0] / 30
+    # the same frames are scored (estimator every 2nd frame from each arrival), only the trigger differs
+    assert high["scores"][0]["frame"] == 5 and not high["triggers"] and high["detected"] == 0
+    assert low["triggers"] and low["triggers"][0]["frame"] == 7 and low["detected"] == 1
+    assert all(s["score"] >= 0 for s in low["scores"])
