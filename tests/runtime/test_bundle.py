@@ -9,10 +9,8 @@ import textwrap
 import pytest
 import torch
 
-from eventvla.events.decoder import DecoderConfig, EventDecoder, load_decoder, save_decoder
-from eventvla.io import atomic_write_json
-from eventvla.policy.adapter import build_policy, load_policy, save_policy
-from eventvla.policy.variants import PolicyConfig
+from eventvla.events.decoder import load_decoder
+from eventvla.policy.adapter import load_policy
 from eventvla.runtime.bundle import (
     BUNDLE_JSON,
     FORMAT_VERSION,
@@ -24,28 +22,6 @@ from eventvla.runtime.bundle import (
     resize_with_pad,
 )
 from eventvla.runtime.schedulers import SchedulerConfig
-
-# 64 px cameras and a 56 px policy: the bundle must resize exactly like the policy does
-FEATURES = {"observation.images.front": {"shape": [64, 64, 3]}, "observation.images.wrist": {"shape": [64, 64, 3]},
-            "observation.state": {"shape": [4]}, "action": {"shape": [4], "names": ["x", "y", "z", "gripper"]}}
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("run")
-    policy = build_policy(PolicyConfig(variant="tiny", device="cpu"), FEATURES, seed=0)
-    save_policy(policy, root / "finetune" / "final")
-    n, t, w = policy.feature_shape
-    torch.manual_seed(1)
-    dcfg = DecoderConfig(n_cams=n, tokens=t, width=w, pool_grid=2, score_scale=0.05)
-    save_decoder(EventDecoder(dcfg), dcfg, root / "decoder", metadata={"note": "random init"})
-    atomic_write_json(root / "thresholds.json", {"percentile": 90, "consecutive": 2, "tasks": {
-        "pick_place": {"threshold": 0.031, "n_static_pairs": 10}, "moving_target": {"threshold": 0.02,
-                                                                                   "n_static_pairs": 8}}})
-    export_bundle(ExportConfig(run_dir=str(root), policy_dir=str(root / "finetune/final"),
-                               decoder_dir=str(root / "decoder"), thresholds=str(root / "thresholds.json"),
-                               output_dir=str(root / "bundle")))
-    return root
 
 
 @pytest.mark.parametrize("shape", [(64, 64), (128, 96), (56, 56), (30, 70)])
@@ -63,7 +39,7 @@ def test_bundle_layout_and_metadata(run_dir):
     meta = bundle.meta
     assert meta["format_version"] == FORMAT_VERSION and meta["estimator"]["image_shape"] == [3, 64, 64]
     assert bundle.cameras == ["observation.images.front", "observation.images.wrist"]
-    assert bundle.threshold("pick_place") == pytest.approx(0.031)
+    assert bundle.threshold("pick_place") == pytest.approx(0.075)
     assert meta["scheduler"]["horizon"] == 50 and meta["scheduler"]["estimator_every"] == 2
     assert meta["scheduler"]["beta"] == 1.2 and meta["scheduler"]["delay_steps"] == 5
     assert len(meta["policy"]["checkpoint_sha256"]) == 64 and meta["policy"]["variant"] == "tiny"
@@ -116,7 +92,7 @@ def test_bundle_scores_match_python_modules_in_a_torch_only_process(run_dir, tmp
     assert out.returncode == 0, out.stderr[-2000:]
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["fwd"] <= 1e-5 and res["img"] <= 1e-5 and res["feat"] <= 1e-5
-    assert res["thr"] == pytest.approx(0.031) and not res["eventvla"]
+    assert res["thr"] == pytest.approx(0.075) and not res["eventvla"]
     assert expected.abs().max() > 0  # a real score, not a constant zero
 
 

@@ -1,0 +1,2 @@
+# Synchronous baseline: infer, then execute the whole chunk; the robot holds during inference.
+name: sync

@@ -1,0 +1,65 @@
+"""``eventvla export``: the TorchScript deployment bundle (event estimator + thresholds + scheduler).
+
+Usage:
+    eventvla export --policy runs/sim/finetune/final --decoder runs/sim/decoder \
+        --thresholds runs/sim/thresholds.json --output runs/sim/bundle
+    eventvla export run_dir=runs/sim scheduler=event device=cuda dtype=bfloat16 output_dir=runs/sim/bundle_gpu
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from eventvla.cli.common import Overrides, PrintConfig, UserError, execute, register_schema
+
+
+def _quote(value: str) -> str:
+    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def register(app: typer.Typer) -> None:
+    register_schema("export", "eventvla.runtime.bundle:ExportConfig", argv=("export",))
+
+    @app.command("export")
+    def export(
+        policy: Annotated[str | None, typer.Option("--policy", "-p", help="Fine-tuned policy checkpoint "
+                                                   "(default: <run_dir>/finetune/final).")] = None,
+        decoder: Annotated[str | None, typer.Option("--decoder", "-d", help="Decoder directory "
+                                                    "(default: <run_dir>/decoder).")] = None,
+        thresholds: Annotated[str | None, typer.Option("--thresholds", "-t", help="thresholds.json "
+                                                       "(default: <run_dir>/thresholds.json).")] = None,
+        output: Annotated[str | None, typer.Option("--output", "-o", help="Bundle folder to write "
+                                                   "(default: <run_dir>/bundle).")] = None,
+        print_config: PrintConfig = False,
+        overrides: Overrides = None,
+    ) -> None:
+        """Export the deployment bundle: estimator.pt, vision.pt, decoder.pt (TorchScript), bundle.json.
+
+        The estimator is the fine-tuned policy's own vision encoder (traced) followed by the event
+        decoder (scripted): forward(anchor_features, current_images) -> score. bundle.json (also
+        embedded in each .pt as _extra_files) holds the per-task thresholds, the scheduler parameters
+        (H, d, beta, rates, consecutive count; pick them with scheduler=<event|fixed_gap|sync|
+        dynamicvla|rtc>) and provenance (versions, config, sha256 of the inputs). The scores are
+        checked against the Python modules before the bundle is renamed into place.
+        """
+        from eventvla.runtime.bundle import BundleError, ExportConfig, export_bundle
+
+        def run(cfg: ExportConfig) -> None:
+            try:
+                out = export_bundle(cfg)
+            except (BundleError, FileExistsError) as err:
+                raise UserError(str(err)) from err
+            import json
+
+            meta = json.loads((out / "bundle.json").read_text())
+            tasks = ", ".join(f"{t} {v:.4g}" for t, v in meta["thresholds"]["tasks"].items())
+            typer.echo(f"wrote {out}/ (estimator {meta['estimator']['feature_shape']} features, "
+                       f"max |bundle - python| {meta['verification']['max_abs_diff']:.2g}; thresholds: {tasks})")
+
+        extra = [f"policy_dir={_quote(policy)}"] if policy else []
+        extra += [f"decoder_dir={_quote(decoder)}"] if decoder else []
+        extra += [f"thresholds={_quote(thresholds)}"] if thresholds else []
+        extra += [f"output_dir={_quote(output)}"] if output else []
+        execute("export", ExportConfig, run, overrides, print_config, extra=extra)

@@ -1,0 +1,186 @@
+"""The integrator API: observations in, actions out at the control rate.
+
+``Controller`` wires a deployment bundle (event estimator + thresholds + scheduler parameters), a
+policy and a scheduler into one object whose ``step(observation)`` the robot's 30 Hz loop calls.
+Inference runs on a worker thread (wall clock) or, for replays, in simulated time.
+
+An observation is either an ``eventvla.sim.world.Observation`` (``images={"front": uint8 HWC, ...}``,
+``state``, ``instruction``) or a dict with the dataset keys (``observation.images.<cam>``,
+``observation.state``, ``task``).
+
+Usage:
+    from eventvla.policy.adapter import load_policy
+    from eventvla.runtime.api import Controller
+
+    policy = load_policy("runs/sim/finetune/final")
+    with Controller("runs/sim/bundle", policy, scheduler="event", task="pick_place") as ctl:
+        while robot.ok():                      # 30 Hz
+            robot.command(ctl.step(robot.observe()))
+    print(ctl.summary())
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from eventvla.runtime.bundle import Bundle, load_bundle
+from eventvla.runtime.clock import Clock, make_clock
+from eventvla.runtime.loop import ChunkResult, InferenceRequest, PolicyFn, Runtime
+from eventvla.runtime.schedulers import SchedulerConfig, build_scheduler
+
+CAMERA_PREFIX = "observation.images."
+
+
+def _images_of(observation: Any) -> dict[str, Any]:
+    images = getattr(observation, "images", None)
+    if images is None and isinstance(observation, dict):
+        images = {k[len(CAMERA_PREFIX):]: v for k, v in observation.items() if k.startswith(CAMERA_PREFIX)}
+    if not images:
+        raise ValueError("observation has no camera images (expected .images or observation.images.* keys)")
+    return images
+
+
+def _chw_float(image: Any) -> torch.Tensor:
+    t = image if isinstance(image, torch.Tensor) else torch.as_tensor(np.asarray(image))
+    if t.ndim == 3 and t.shape[-1] == 3 and t.shape[0] != 3:
+        t = t.permute(2, 0, 1)
+    return t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
+
+
+def observation_frame(observation: Any, cameras: tuple[str, ...] | list[str], task: str | None = None) -> dict:
+    """A live observation as the policy's frame dict (dataset keys; ``PolicyHandle.make_batch`` input)."""
+    images = _images_of(observation)
+    frame: dict[str, Any] = {}
+    for cam in cameras:
+        short = cam[len(CAMERA_PREFIX):] if cam.startswith(CAMERA_PREFIX) else cam
+        if short not in images:
+            raise KeyError(f"observation lacks camera {short!r} (has {sorted(images)}); the policy needs {list(cameras)}")
+        frame[cam] = images[short]
+    state = getattr(observation, "state", None)
+    if state is None and isinstance(observation, dict):
+        state = observation.get("observation.state", observation.get("state"))
+    frame["observation.state"] = np.asarray(state, dtype=np.float32)
+    instruction = getattr(observation, "instruction", None)
+    if instruction is None and isinstance(observation, dict):
+        instruction = observation.get("task", observation.get("instruction"))
+    frame["task"] = instruction if instruction is not None else (task or "")
+    return frame
+
+
+class BundleEstimator:
+    """The runtime's estimator backed by a bundle's TorchScript module.
+
+    Args:
+        bundle: A loaded bundle.
+        device: Where observations' images go (the module's device).
+    """
+
+    def __init__(self, bundle: Bundle, device: str | None = None):
+        self.module = bundle.estimator
+        self.cameras = bundle.cameras
+        self.device = torch.device(device or bundle.meta["estimator"]["device"])
+
+    def images(self, observation: Any) -> torch.Tensor:
+        """(1, n_cams, 3, h, w) float [0, 1] in the bundle's camera order."""
+        frame = observation_frame(observation, self.cameras)
+        return torch.stack([_chw_float(frame[c]) for c in self.cameras]).unsqueeze(0).to(self.device)
+
+    def encode(self, observation: Any) -> torch.Tensor:
+        with torch.no_grad():
+            return self.module.encode(self.images(observation))
+
+    def score(self, anchor: Any, observation: Any) -> float:
+        anchor = torch.as_tensor(anchor, device=self.device)
+        if anchor.dim() == 3:  # one frame's (n_cams, tokens, width)
+            anchor = anchor.unsqueeze(0)
+        with torch.no_grad():
+            return float(self.module(anchor, self.images(observation))[0])
+
+
+def policy_callable(policy: Any, seed: int = 0, task: str | None = None) -> PolicyFn:
+    """Wraps a ``PolicyHandle`` (``eventvla.policy.adapter``) as the runtime's ``policy_fn``.
+
+    The flow noise is seeded per (seed, chunk index) for reproducible rollouts; RTC arguments are
+    passed when the request carries them (the handle must then be ``policy.rtc(...)``'s twin).
+    """
+
+    def policy_fn(request: InferenceRequest) -> ChunkResult:
+        batch = policy.make_batch([observation_frame(request.observation, policy.cameras, task)])
+        noise = policy.flow_noise([seed * 1_000_003 + request.chunk_id])
+        kwargs = {}
+        if request.inference_delay is not None:
+            left = request.prev_chunk_left_over
+            kwargs = {"inference_delay": request.inference_delay, "execution_horizon": request.execution_horizon,
+                      "prev_chunk_left_over": None if left is None else torch.as_tensor(left).unsqueeze(0)}
+        out = policy.predict_chunk(batch, noise, **kwargs)
+        return ChunkResult(actions=out.actions[0].cpu().numpy(), actions_model=out.actions_model[0].cpu().numpy(),
+                           features=out.features[0:1])
+
+    return policy_fn
+
+
+class Controller:
+    """Observations in, actions out at the control rate, scheduled as the bundle says.
+
+    Args:
+        bundle: A bundle folder or a loaded ``Bundle``.
+        policy: A ``PolicyHandle`` (wrapped with :func:`policy_callable`; its RTC twin is made for
+            ``scheduler="rtc"``) or any ``policy_fn(InferenceRequest) -> ChunkResult``.
+        scheduler: A scheduler name (the bundle's parameters with that name) or a ``SchedulerConfig``.
+        task: The task whose event threshold applies (``event`` scheduler).
+        clock: ``wall`` (worker thread; the caller's loop sets the rate), ``sim`` (inference takes
+            exactly d steps) or a Clock instance.
+        seed: Flow-noise seed (PolicyHandle only).
+        **overrides: SchedulerConfig fields to change (e.g. ``gap_steps=5``, ``delay_steps=8``).
+    """
+
+    def __init__(self, bundle: Bundle | str | Path, policy: Any, scheduler: str | SchedulerConfig = "event",
+                 task: str | None = None, clock: str | Clock = "wall", seed: int = 0, **overrides: Any):
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
+        if isinstance(scheduler, SchedulerConfig):
+            cfg = scheduler
+        else:
+            cfg = self.bundle.scheduler_config(name=scheduler, **overrides)
+        threshold = None
+        if cfg.name == "event":
+            if task is None:
+                raise ValueError(f"scheduler 'event' needs task= (calibrated: {sorted(self.bundle.thresholds)})")
+            threshold = self.bundle.threshold(task)
+        sched = build_scheduler(cfg, threshold)
+        if hasattr(policy, "predict_chunk"):
+            if sched.guided:
+                policy = policy.rtc(enabled=True, execution_horizon=cfg.execution_horizon)
+            policy = policy_callable(policy, seed=seed, task=task)
+        if isinstance(clock, str):
+            clock = make_clock(clock, cfg.control_hz, pace=False)
+        estimator = BundleEstimator(self.bundle) if sched.uses_estimator else None
+        self.scheduler_config = cfg
+        self.runtime = Runtime(sched, policy, estimator, clock)
+
+    def step(self, observation: Any) -> np.ndarray:
+        """The action (action_dim,) float32 to send at this control tick."""
+        return self.runtime.step(observation)
+
+    def reset(self) -> None:
+        """Starts a new episode (the next step runs the initial inference)."""
+        self.runtime.reset()
+
+    def records(self) -> dict:
+        """Accounting rows and summary (JSON-able)."""
+        return self.runtime.accounting.to_dict()
+
+    def summary(self) -> dict:
+        return self.runtime.accounting.summary()
+
+    def close(self) -> None:
+        self.runtime.close()
+
+    def __enter__(self) -> Controller:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
