@@ -213,3 +213,20 @@ def test_existing_output_and_bad_paths_are_usage_errors(make_log, run, tmp_path,
     failed_cleanly(code, out, EXIT_BAD_INPUT, "nope.mcap", "no such file")
     code, out = run(good, "on_missing=sometimes")
     failed_cleanly(code, out, EXIT_USAGE, "on_missing")
+
+
+@pytest.mark.parametrize("on_missing", ["drop", "reject"])
+def test_a_gap_beyond_max_age_drops_frames_or_rejects_the_episode(make_log, run, tmp_path, on_missing,
+                                                                  failed_cleanly):
+    msgs = [m for m in js_msgs() if not (m.topic == "/camera/front/compressed" and 1.0 <= m.log_time_ns * 1e-9 < 1.2)]
+    path = make_log("pick_place/dynamic/gap.mcap", msgs)
+    code, out = run(path, f"on_missing={on_missing}")
+    if on_missing == "reject":
+        failed_cleanly(code, out, EXIT_BAD_INPUT, str(path), "miss a stream beyond its max age", "'front'")
+        return
+    assert code == 0, out
+    ep = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())["episode_summaries"][0]
+    # 6 images missing (1.0 .. 1.167 s): the grid points 1.05 .. 1.18 s hold an image older than 50 ms
+    # (the one at ~1.017 s is 50 ms +- jitter away from the last image before the gap)
+    assert ep["missing_per_stream"]["front"] == ep["frames_dropped"] in (5, 6)
+    assert ep["frames_kept"] + ep["frames_dropped"] == ep["frames_grid"]
