@@ -136,6 +136,9 @@ def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport)
         raise UserError(f"no episode imported from {len(logs)} log(s); skipped: "
                         + "; ".join(f"{s['source']}: {s['reason']}" for s in report.skipped), EXIT_BAD_INPUT)
     dataset.finalize()
+    images = tmp / "images"
+    if cfg.use_videos and images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
+        shutil.rmtree(images)  # LeRobot's empty staging folders for the frames it encoded to video
     write_episode_infos(tmp, infos)
     save_resolved(cfg, tmp, CONFIG_FILE)
     summary = {**report.to_dict(), "config": to_dict(cfg), "versions": versions(), "git": git_commit()}

@@ -46,6 +46,9 @@ class Log:
 def find_logs(paths: list[str | Path]) -> list[Path]:
     """Expands files and folders into a sorted list of logs (a rosbag2 folder counts as one log).
 
+    Inside a folder, an episode recorded both as ``X.mcap`` and ``X.bag`` (``sim record format=both``)
+    is imported once, from the ``.mcap``; files named explicitly are always imported.
+
     Raises:
         LogError: a path does not exist or holds no log.
     """
@@ -64,6 +67,7 @@ def find_logs(paths: list[str | Path]) -> list[Path]:
             inner = [q for q in p.rglob("*") if q.is_file() and q.suffix in LOG_SUFFIXES
                      and not (q.parent / "metadata.yaml").is_file()]
             inner += [q.parent for q in p.rglob("metadata.yaml")]
+            inner = [q for q in inner if not (q.suffix == ".bag" and q.with_suffix(".mcap") in inner)]
             if not inner:
                 raise LogError(str(p), "folder holds no .mcap, .bag or rosbag2 log")
             found.extend(inner)

@@ -126,10 +126,19 @@ def test_video_dataset_loads_with_decoded_frames(make_log, cfg_for, tmp_path):
     ds = load(cfg.output_dir)
     assert ds.meta.video_keys == ["observation.images.front", "observation.images.wrist"]
     assert list((tmp_path / "dataset" / "videos").rglob("*.mp4"))
+    assert not (tmp_path / "dataset" / "images").exists()
     ep = decode_log(path, cfg).episodes[0]
     frame = ds[5]["observation.images.wrist"].numpy().transpose(1, 2, 0) * 255
     assert frame.shape == (64, 64, 3)
     assert np.abs(frame - ep.frames["observation.images.wrist"][5]).mean() < 12.0  # lossy AV1
+
+
+def test_a_folder_with_the_same_episode_as_mcap_and_bag_imports_it_once(make_log, cfg_for, tmp_path):
+    mcap = make_log("pick_place/dynamic/ep000001.mcap")
+    make_log("pick_place/dynamic/ep000001.bag")
+    other = make_log("pick_place/static/ep000002.bag", seed=2)
+    report = import_logs(cfg_for(tmp_path / "logs", "dry_run=true"))
+    assert [s["source"] for s in report.episode_summaries] == [str(mcap), str(other)]
 
 
 def test_dry_run_validates_and_writes_nothing(make_log, cfg_for, tmp_path):
