@@ -12,7 +12,6 @@ Usage:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import tempfile
 import time
 
@@ -48,22 +47,31 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--format", default="mcap")
     parser.add_argument("--corpus", type=int, default=0, help="also time N base-corpus episodes")
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    base = baseline(300, args.image_size)
-    print(f"baseline physics+render {args.image_size}px: {base:.1f}x real time "
-          f"({1000 / (base * 30):.2f} ms per control step)")
     per_task = max(args.episodes // 2, 1)
+    dynamic = max(per_task // 2, 1)
+    counts = EpisodeCounts(static=per_task - dynamic, dynamic=dynamic)
+    ratios = []
     with tempfile.TemporaryDirectory() as tmp:
+        # Baseline and recorder alternate, so that load from other processes hits both alike.
+        for rep in range(args.repeats):
+            base = baseline(300, args.image_size)
+            print(f"[{rep}] baseline physics+render {args.image_size}px: {base:.1f}x real time "
+                  f"({1000 / (base * 30):.2f} ms per control step)")
+            for workers in sorted({1, args.workers}):
+                cfg = RecordConfig(output_dir=f"{tmp}/r{rep}w{workers}", episodes=counts, image_size=args.image_size,
+                                   format=args.format, workers=workers)
+                wall, s = timed_record(cfg)
+                speed = s["sim_s"] / wall
+                ratios.append((workers, speed, speed / base))
+                print(f"[{rep}] record {args.format} {args.image_size}px workers={workers}: {s['episodes']} episodes, "
+                      f"{s['sim_s']:.1f} s sim in {wall:.1f} s wall = {speed:.1f}x real time "
+                      f"({speed / base:.2f}x the baseline)")
         for workers in sorted({1, args.workers}):
-            cfg = RecordConfig(output_dir=f"{tmp}/w{workers}", condition="dynamic",
-                               episodes=EpisodeCounts(static=0, dynamic=per_task // 2 or 1),
-                               image_size=args.image_size, format=args.format, workers=workers)
-            cfg = dataclasses.replace(cfg, episodes=EpisodeCounts(static=per_task - cfg.episodes.dynamic,
-                                                                  dynamic=cfg.episodes.dynamic), condition="all")
-            wall, s = timed_record(cfg)
-            print(f"record {args.format} {args.image_size}px workers={workers}: {s['episodes']} episodes, "
-                  f"{s['sim_s']:.1f} s sim in {wall:.1f} s wall = {s['sim_s'] / wall:.1f}x real time "
-                  f"({s['sim_s'] / wall / base:.2f}x the baseline)")
+            mine = [r for r in ratios if r[0] == workers]
+            print(f"median over {len(mine)} runs, workers={workers}: {np.median([r[1] for r in mine]):.1f}x real time, "
+                  f"{np.median([r[2] for r in mine]):.2f}x the baseline")
         if args.corpus:
             cfg = load_config("sim_record", RecordConfig, ["sim_preset=base_corpus", f"output_dir={tmp}/corpus",
                                                           f"episodes.static={max(args.corpus // 2, 1)}",
