@@ -13,9 +13,11 @@ Usage:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import re
 import shutil
+from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -169,8 +171,17 @@ def _results(logs: list[Path], cfg: ImportConfig, bar) -> Iterator[LogResult]:
     import multiprocessing as mp
 
     # spawn: the parent holds torch/lerobot threads, which fork does not carry safely.
-    with ProcessPoolExecutor(min(cfg.workers, len(logs)), mp_context=mp.get_context("spawn")) as pool:
-        for r in pool.map(_decode_one, logs, [cfg] * len(logs)):
+    workers = min(cfg.workers, len(logs))
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        # A bounded window of logs in flight: decoded episodes wait in memory only until written.
+        pending: deque = deque()
+        todo = iter(logs)
+        for p in itertools.islice(todo, 2 * workers):
+            pending.append(pool.submit(_decode_one, p, cfg))
+        while pending:
+            r = pending.popleft().result()
+            for p in itertools.islice(todo, 1):
+                pending.append(pool.submit(_decode_one, p, cfg))
             bar.update()
             yield r
 
