@@ -63,12 +63,13 @@ class RecordedEpisode:
         return self.frames[0]
 
     def step(self, action: np.ndarray) -> Any:
-        self.index = min(self.index + 1, len(self.frames) - 1)
-        return self.frames[self.index]
+        self.index += 1
+        return self.frames[min(self.index, len(self.frames) - 1)]
 
     @property
     def done(self) -> bool:
-        return self.index >= len(self.frames) - 1
+        """True once the last frame has been handed to the runtime (every frame is one tick)."""
+        return self.index >= len(self.frames)
 
 
 def score_episode(bundle: Any, frames: list[Any], actions: np.ndarray, threshold: float) -> dict[str, Any]:
