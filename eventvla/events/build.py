@@ -267,7 +267,7 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     if cfg.pool > 1 and (side * side != tokens or side % cfg.pool):
         raise BuildEventsError(f"pool={cfg.pool}: the {tokens} tokens per camera do not form a grid divisible by it")
     run_info = {
-        "chunk_size": horizon, "delay_steps": cfg.delay_steps, "num_prefix": num_k,
+        "chunk_size": horizon, "delay_steps": cfg.delay_steps, "num_prefix": num_k, "fps": float(dataset.meta.fps),
         "cameras": list(policy.cameras), "feature_shape": [n_cams, tokens // cfg.pool ** 2, width],
         "pool": cfg.pool, "variant": policy.variant, "checkpoint": str(ckpt),
         "checkpoint_sha256": fingerprint["checkpoint_sha256"], "dataset_dir": str(root), "base_seed": cfg.seed,

@@ -58,18 +58,28 @@ def make_dataset(root: Path, lengths=(16, 18, 15), conditions=None, sidecar: boo
     return root
 
 
-def make_policy(out_dir: Path, dataset_root: Path, chunk_size: int = 12, seed: int = 0) -> Path:
-    """A randomly initialised tiny policy for the dataset, saved as a checkpoint ``load_policy`` accepts."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+def policy_stats(meta) -> dict:
+    """Normalisation stats for a policy from a dataset's metadata (absolute stats reused as relative ones:
+    fine for random weights, which is all these factories build)."""
+    from eventvla.policy.adapter import ABS_ACTION_STATS
 
-    from eventvla.policy.adapter import ABS_ACTION_STATS, build_policy, save_policy
-    from eventvla.policy.variants import PolicyConfig
-
-    meta = LeRobotDataset("local/events_test", root=dataset_root).meta
     stats = {k: {s: np.asarray(v) for s, v in d.items() if s in ("q01", "q99", "mean", "std", "min", "max")}
              for k, d in meta.stats.items() if k in ("observation.state", "action")}
     stats[ABS_ACTION_STATS] = stats["action"]
-    pcfg = PolicyConfig(variant="tiny", chunk_size=chunk_size, image_size=56, num_inference_steps=3,
+    return stats
+
+
+def make_policy(out_dir: Path, dataset_root: Path, chunk_size: int = 12, seed: int = 0,
+                num_inference_steps: int = 3) -> Path:
+    """A randomly initialised tiny policy for the dataset, saved as a checkpoint ``load_policy`` accepts."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from eventvla.policy.adapter import build_policy, save_policy
+    from eventvla.policy.variants import PolicyConfig
+
+    meta = LeRobotDataset("local/events_test", root=dataset_root).meta
+    stats = policy_stats(meta)
+    pcfg = PolicyConfig(variant="tiny", chunk_size=chunk_size, image_size=56, num_inference_steps=num_inference_steps,
                         tokenizer_max_length=48, device="cpu")
     handle = build_policy(pcfg, meta.features, stats, seed=seed, device="cpu")
     return save_policy(handle, out_dir)
