@@ -148,15 +148,16 @@ def _lerobot_config(spec: VariantSpec, pcfg: PolicyConfig, features: dict[str, A
     )
 
 
-def _construct(spec: VariantSpec, config: PI05Config) -> PI05Policy:
+def _construct(spec: VariantSpec, config: PI05Config, meta: bool = False) -> PI05Policy:
     with _variant_swap(spec):
-        if config.device == "meta":
-            # Shapes only (no memory): used to count the real model's parameters on a small machine.
-            config.device = "cpu"
-            with torch.device("meta"):
-                policy = PI05Policy(config)
-            config.device = "meta"
-            return policy
+        if meta:
+            # Shapes only (no memory): counts the real model's parameters on a small machine.
+            device, config.device = config.device, "meta"  # PI05Policy moves itself to config.device
+            try:
+                with torch.device("meta"):
+                    return PI05Policy(config)
+            finally:
+                config.device = device
         return PI05Policy(config)
 
 
@@ -452,6 +453,11 @@ class PolicyHandle:
         self.metadata["lora"] = {"r": r, "alpha": alpha, "dropout": dropout, "target_modules": target_modules}
         return sum(p.numel() for p in self.policy.parameters() if p.requires_grad)
 
+    def set_stats(self, stats: dict) -> None:
+        """Replaces the normalisation statistics (e.g. a fine-tuning dataset's); processors are rebuilt."""
+        self.stats = _as_tensor_stats(stats)
+        self._processors = None
+
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.policy.parameters() if p.requires_grad or not trainable_only)
 
@@ -488,10 +494,11 @@ def build_policy(pcfg: PolicyConfig, features: dict[str, Any], stats: dict | Non
         stats: Normalisation statistics ``{key: {"q01": ..., ...}}`` incl. :data:`ABS_ACTION_STATS`.
     """
     spec = get_variant(pcfg.variant)
-    config = _lerobot_config(spec, pcfg, features, device or _resolve_device(pcfg.device))
+    meta_device = device == "meta"
+    config = _lerobot_config(spec, pcfg, features, "cpu" if meta_device else device or _resolve_device(pcfg.device))
     torch.manual_seed(seed)
-    policy = _construct(spec, config)
-    if pcfg.pretrained_dir and config.device != "meta":
+    policy = _construct(spec, config, meta=meta_device)
+    if pcfg.pretrained_dir and not meta_device:
         _load_pretrained_pi05(policy, Path(pcfg.pretrained_dir))
     tokenizer = Path(pcfg.tokenizer_dir) if pcfg.tokenizer_dir else None
     if tokenizer is None and spec.name == "tiny":
@@ -499,9 +506,27 @@ def build_policy(pcfg: PolicyConfig, features: dict[str, Any], stats: dict | Non
     if tokenizer is not None and not (tokenizer / "tokenizer_config.json").is_file():
         raise PolicyCheckpointError(f"policy.tokenizer_dir={tokenizer}: no tokenizer_config.json there "
                                     "(expected a local tokenizer directory, e.g. PaliGemma's for pi05)")
-    stats = None if stats is None else {k: {s: torch.as_tensor(np.asarray(v), dtype=torch.float32)
-                                            for s, v in d.items()} for k, d in stats.items()}
-    return PolicyHandle(policy, spec, pcfg, stats, tokenizer, {"kind": "full", "seed": seed})
+    meta = {"kind": "full", "seed": seed, "features": _json_features(features)}
+    return PolicyHandle(policy, spec, pcfg, _as_tensor_stats(stats), tokenizer, meta)
+
+
+def _as_tensor_stats(stats: dict | None) -> dict | None:
+    if stats is None:
+        return None
+    return {k: {s: torch.as_tensor(np.asarray(v), dtype=torch.float32) for s, v in d.items()} for k, d in stats.items()}
+
+
+def _json_features(features: dict[str, Any]) -> dict[str, Any]:
+    keep = [k for k in features if k.startswith("observation.images.") or k in (OBS_STATE, ACTION)]
+    return {k: {"shape": [int(x) for x in features[k]["shape"]], "names": features[k].get("names")} for k in keep}
+
+
+def resolve_checkpoint(path: Path | str) -> Path:
+    """A policy checkpoint directory, or a training run directory holding one in ``final/``."""
+    path = Path(path)
+    if not (path / METADATA_FILE).is_file() and (path / "final" / METADATA_FILE).is_file():
+        return path / "final"
+    return path
 
 
 def _load_pretrained_pi05(policy: PI05Policy, directory: Path) -> None:
@@ -531,13 +556,17 @@ def save_policy(handle: PolicyHandle, out_dir: Path | str, extra: dict | None = 
     meta = {**handle.metadata, **(extra or {})}
     if handle.peft_model is not None:
         handle.peft_model.save_pretrained(str(out))
-        base = Path(meta["base_checkpoint"])
-        size = sum(p.stat().st_size for p in base.rglob("*") if p.is_file())
-        if size <= _COPY_BASE_MAX_BYTES:
-            shutil.copytree(base, out / BASE_SUBDIR)
-            meta["base_checkpoint"] = BASE_SUBDIR
-        else:
-            meta["base_checkpoint"] = str(base.resolve())
+        # The base is an eventvla checkpoint (copied when small, else referenced) or, for pi05 on
+        # stock weights, empty: rebuilt from policy_config.pretrained_dir.
+        base = meta.get("base_checkpoint") or ""
+        if base:
+            base = Path(base)
+            size = sum(p.stat().st_size for p in base.rglob("*") if p.is_file())
+            if size <= _COPY_BASE_MAX_BYTES:
+                shutil.copytree(base, out / BASE_SUBDIR)
+                meta["base_checkpoint"] = BASE_SUBDIR
+            else:
+                meta["base_checkpoint"] = str(base.resolve())
         meta["kind"] = "lora"
     else:
         handle.policy.save_pretrained(str(out))
@@ -583,6 +612,8 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
                 merge_lora: bool = True) -> PolicyHandle:
     """Loads a checkpoint written by :func:`save_policy`, applying its variant's sizes before building.
 
+    ``checkpoint_dir`` may also be a training run directory (its ``final/`` is used).
+
     Args:
         expect_variant: Fail unless the checkpoint is of this variant.
         device: Overrides the recorded ``policy.device`` (``auto``/``cpu``/``cuda``).
@@ -593,7 +624,7 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
     """
     from safetensors.torch import load_model
 
-    root = Path(checkpoint_dir)
+    root = resolve_checkpoint(checkpoint_dir)
     meta = read_metadata(root)
     if expect_variant is not None and meta["variant"] != expect_variant:
         raise PolicyCheckpointError(f"{root}: checkpoint variant is '{meta['variant']}', expected '{expect_variant}' "
@@ -606,8 +637,11 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
     if meta["kind"] == "lora":
         from peft import PeftModel
 
-        base_dir = Path(meta["base_checkpoint"])
-        base = load_policy(base_dir if base_dir.is_absolute() else root / base_dir, meta["variant"], device)
+        if meta.get("base_checkpoint"):
+            base_dir = Path(meta["base_checkpoint"])
+            base = load_policy(base_dir if base_dir.is_absolute() else root / base_dir, meta["variant"], device)
+        else:
+            base = build_policy(pcfg, meta["features"], None, device=device)
         peft_model = PeftModel.from_pretrained(base.policy, str(root))
         policy = peft_model.merge_and_unload() if merge_lora else peft_model.base_model.model
         handle = PolicyHandle(policy, base.spec, pcfg, stats or base.stats, tokenizer or base.tokenizer_dir, meta)

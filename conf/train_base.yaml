@@ -1,0 +1,17 @@
+# eventvla train-base: trains the tiny pi05 from scratch (full training, no LoRA) on a large corpus of
+# static sim episodes; stands in for pi05's pretraining. The policy group (last) wins over this file.
+defaults:
+  - _schema
+  - _self_
+  - policy: tiny
+dataset_root: runs/sim/base_corpus
+output_dir: runs/sim/base
+episodes: static
+steps: 3000
+batch_size: 32
+save_every: 500
+optim:
+  lr: 1.0e-3
+  warmup_steps: 200
+lora:
+  enabled: false

@@ -1,0 +1,107 @@
+"""The policy's view of a LeRobot v3 dataset: episode selection by condition, action chunks, stats.
+
+pi05 trains on action chunks (H future actions per frame, via ``delta_timestamps``); its
+normalisation uses quantiles (``q01``/``q99``). With relative actions the model's action statistics
+are those of ``action - state`` over valid chunks (lerobot's ``compute_relative_action_stats``); the
+absolute action statistics are kept too, as the label space of ``PolicyHandle.normalize_actions``.
+
+Usage:
+    episodes = select_episodes(root, "static")
+    dataset = open_dataset(root, episodes, chunk_size=50)
+    stats = policy_stats(dataset, chunk_size=50, relative=True)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eventvla.episodes import read_episode_infos
+
+SELECTIONS = ("static", "dynamic", "all")
+#: Keys of a dataset item that the policy uses (the rest, e.g. stamps, stays out of batches).
+STATE, ACTION = "observation.state", "action"
+
+
+def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple[int, ...] = ()) -> list[int]:
+    """Episode indices of a condition (``static``, ``dynamic`` or ``all``) from the sidecar.
+
+    Raises:
+        ValueError: unknown condition, or no episode matches.
+        FileNotFoundError: the dataset has no ``meta/eventvla_episodes.jsonl``.
+    """
+    if condition not in SELECTIONS:
+        raise ValueError(f"episodes={condition!r}: expected one of {SELECTIONS}")
+    infos = read_episode_infos(root)
+    chosen = sorted(e.episode_index for e in infos
+                    if (condition == "all" or e.condition == condition) and e.episode_index not in set(exclude))
+    if not chosen:
+        raise ValueError(f"{Path(root)}/meta/eventvla_episodes.jsonl: no {condition} episodes "
+                         f"(of {len(infos)}) left to train on")
+    return chosen
+
+
+def split_heldout(episodes: list[int], n_heldout: int) -> tuple[list[int], list[int]]:
+    """(train, held-out): the last ``n_heldout`` episodes by index are held out."""
+    if n_heldout >= len(episodes):
+        raise ValueError(f"heldout_episodes={n_heldout} leaves none of {len(episodes)} episodes to train on")
+    cut = len(episodes) - n_heldout
+    return episodes[:cut], episodes[cut:]
+
+
+def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, with_chunks: bool = True):
+    """A ``LeRobotDataset`` over ``episodes`` whose items carry the H-step action chunk.
+
+    Frames near an episode's end get chunks padded with the last action (``action_is_pad`` marks them).
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"{root}/meta/info.json: missing; expected a LeRobot v3 dataset directory")
+    probe = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=episodes[:1] if episodes else None)
+    fps = probe.meta.fps
+    delta = {ACTION: [i / fps for i in range(chunk_size)]} if with_chunks else None
+    return LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=episodes, delta_timestamps=delta)
+
+
+def policy_stats(dataset, chunk_size: int, relative: bool, exclude_joints: tuple[str, ...] = ("gripper",)) -> dict:
+    """Normalisation statistics for the policy: state, (relative) action chunks, absolute actions.
+
+    Computed over the dataset's selected episodes (the training subset), as numpy arrays. Relative
+    chunk statistics cover every frame's chunk as training sees it (past an episode's end the last
+    action repeats, as lerobot pads it), so episodes shorter than H count too.
+    """
+    from eventvla.policy.adapter import ABS_ACTION_STATS
+
+    hf = dataset.hf_dataset
+    state = np.asarray(hf[STATE], dtype=np.float64)
+    action = np.asarray(hf[ACTION], dtype=np.float64)
+    stats = {STATE: _quantile_stats(state), ABS_ACTION_STATS: _quantile_stats(action)}
+    if not relative:
+        stats[ACTION] = stats[ABS_ACTION_STATS]
+        return stats
+    names = dataset.meta.features[ACTION].get("names") or []
+    mask = np.array([not any(x in str(n).lower() for x in exclude_joints) for n in names] or [True] * action.shape[1])
+    episode = np.asarray(hf["episode_index"])
+    chunks = []
+    for ep in np.unique(episode):
+        rows = np.flatnonzero(episode == ep)
+        a, s = action[rows], state[rows]
+        idx = np.minimum(np.arange(len(rows))[:, None] + np.arange(chunk_size)[None, :], len(rows) - 1)
+        chunks.append((a[idx] - s[:, None, :] * mask[None, None, :]).reshape(-1, a.shape[1]))
+    stats[ACTION] = _quantile_stats(np.concatenate(chunks))
+    return stats
+
+
+def _quantile_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    q = {f"q{p:02d}": np.quantile(x, p / 100, axis=0) for p in (1, 10, 50, 90, 99)}
+    return {"mean": x.mean(0), "std": x.std(0), "min": x.min(0), "max": x.max(0), "count": np.array([len(x)]), **q}
+
+
+def batch_for_policy(item_batch: dict[str, Any], cameras: tuple[str, ...]) -> dict[str, Any]:
+    """The keys of a collated dataset batch that the pre-processor needs."""
+    keep = (*cameras, STATE, ACTION, "task")
+    return {k: item_batch[k] for k in keep if k in item_batch}

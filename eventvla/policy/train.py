@@ -1,0 +1,334 @@
+"""The one training loop behind ``eventvla train-base`` (full training from scratch) and
+``eventvla finetune`` (LoRA on a base checkpoint, static episodes only); they differ only in config.
+
+The loop runs under ``accelerate.Accelerator`` (the same code on one CPU and on several GPUs via
+``accelerate launch``), logs to ``metrics.jsonl`` with a tqdm bar, writes resumable checkpoints
+atomically every ``save_every`` steps (trainable weights, optimizer, scheduler, step, RNG) and, at the
+end, a policy checkpoint in ``final/`` that ``eventvla.policy.adapter.load_policy`` reads.
+
+Usage:
+    cfg = load_config("finetune", TrainConfig, ["dataset_root=runs/x/dataset", "init_from=runs/x/base"])
+    train(cfg)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from eventvla.policy.variants import PolicyConfig
+
+CHECKPOINTS = "checkpoints"
+LAST = "last.json"
+METRICS = "metrics.jsonl"
+
+
+@dataclass(frozen=True)
+class LoraSettings:
+    """LoRA (peft) settings. ``target_modules`` is a regex over module names; empty = the adapter's
+    default (attention projections of the VLM and the expert, action and time projections)."""
+
+    enabled: bool = False
+    r: int = 16
+    alpha: int = 32
+    dropout: float = 0.0
+    target_modules: str = ""
+
+
+@dataclass(frozen=True)
+class OptimSettings:
+    """AdamW with linear warm-up then cosine decay to ``lr * final_lr_ratio`` at the last step."""
+
+    lr: float = 1e-3
+    warmup_steps: int = 200
+    final_lr_ratio: float = 0.1
+    weight_decay: float = 0.01
+    beta1: float = 0.9
+    beta2: float = 0.95
+    eps: float = 1e-8
+    grad_clip_norm: float = 1.0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run (``conf/train_base.yaml``, ``conf/finetune.yaml``).
+
+    Attributes:
+        dataset_root: LeRobot v3 dataset with the eventvla sidecar.
+        output_dir: Run directory: checkpoints/, metrics.jsonl, config.yaml, final/, _SUCCESS.
+        init_from: Base policy checkpoint (or run dir) to start from; empty = new weights.
+        episodes: Which episodes to train on: ``static``, ``dynamic`` or ``all``.
+        heldout_episodes: The last N selected episodes (by index) are held out for evaluation.
+        steps, batch_size: Optimizer steps and per-process batch size.
+        save_every: Checkpoint period in steps; ``keep_checkpoints`` most recent are kept.
+        resume: Continue from the last checkpoint in ``output_dir`` when there is one.
+        mixed_precision: Accelerate's ``no`` | ``bf16`` | ``fp16``.
+        max_steps_this_run: Stop after this many steps in this invocation, leaving a checkpoint to
+            resume from (time-sliced training on a shared machine); 0 = run to ``steps``.
+    """
+
+    dataset_root: str = "runs/sim/dataset"
+    output_dir: str = "runs/sim/base"
+    init_from: str = ""
+    episodes: str = "static"
+    heldout_episodes: int = 0
+    steps: int = 3000
+    batch_size: int = 32
+    save_every: int = 500
+    keep_checkpoints: int = 2
+    log_every: int = 10
+    num_workers: int = 0
+    seed: int = 0
+    resume: bool = True
+    mixed_precision: str = "no"
+    max_steps_this_run: int = 0
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    optim: OptimSettings = field(default_factory=OptimSettings)
+    lora: LoraSettings = field(default_factory=LoraSettings)
+
+
+def lr_lambda(optim: OptimSettings, total_steps: int):
+    """The schedule's multiplier of ``optim.lr`` at a step."""
+
+    def f(step: int) -> float:
+        if step < optim.warmup_steps:
+            return (step + 1) / optim.warmup_steps
+        span = max(total_steps - optim.warmup_steps, 1)
+        progress = min((step - optim.warmup_steps) / span, 1.0)
+        return optim.final_lr_ratio + (1 - optim.final_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return f
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Trains (or resumes) and writes ``<output_dir>/final``; returns that directory (or, when stopped
+    early by ``max_steps_this_run``, the checkpoint to resume from).
+
+    Raises:
+        eventvla.cli.common.UserError: bad dataset, base checkpoint or settings (message names them).
+    """
+    import torch
+    from accelerate import Accelerator, DataLoaderConfiguration
+    from tqdm import tqdm
+
+    from eventvla.cli.common import UserError
+    from eventvla.config import save_resolved
+    from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
+    from eventvla.policy import adapter
+    from eventvla.policy.data import (
+        batch_for_policy,
+        open_dataset,
+        policy_stats,
+        select_episodes,
+        split_heldout,
+    )
+
+    out = Path(cfg.output_dir)
+    if is_done(out):
+        raise UserError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
+    if cfg.lora.enabled and not (cfg.init_from or cfg.policy.pretrained_dir):
+        raise UserError("lora.enabled needs a base: set init_from (eventvla checkpoint) or policy.pretrained_dir")
+    if cfg.init_from:  # fail before any heavy work when the base is of another variant
+        try:
+            base_meta = adapter.read_metadata(adapter.resolve_checkpoint(cfg.init_from))
+        except adapter.PolicyCheckpointError as err:
+            raise UserError(f"init_from={cfg.init_from}: {err}") from err
+        if base_meta["variant"] != cfg.policy.variant:
+            raise UserError(f"init_from={cfg.init_from}: checkpoint variant is '{base_meta['variant']}', expected "
+                            f"'{cfg.policy.variant}' (policy={cfg.policy.variant}); pick policy={base_meta['variant']}")
+    accelerator = Accelerator(cpu=cfg.policy.device == "cpu", mixed_precision=cfg.mixed_precision,
+                              dataloader_config=DataLoaderConfiguration(use_seedable_sampler=True))
+    _seed_everything(cfg.seed + accelerator.process_index)
+
+    try:
+        selected = select_episodes(cfg.dataset_root, cfg.episodes)
+        train_eps, heldout = split_heldout(selected, cfg.heldout_episodes)
+        dataset = open_dataset(cfg.dataset_root, train_eps, cfg.policy.chunk_size)
+    except (FileNotFoundError, ValueError) as err:
+        raise UserError(f"dataset_root={cfg.dataset_root}: {err}") from err
+    stats = policy_stats(dataset, cfg.policy.chunk_size, cfg.policy.use_relative_actions)
+
+    device = str(accelerator.device)
+    try:
+        if cfg.init_from:
+            handle = adapter.load_policy(cfg.init_from, expect_variant=cfg.policy.variant, device=device)
+            if handle.chunk_size != cfg.policy.chunk_size:
+                raise UserError(f"init_from={cfg.init_from}: chunk_size {handle.chunk_size}, "
+                                f"config policy.chunk_size={cfg.policy.chunk_size}")
+            handle.set_stats(stats)
+            handle.metadata["base_checkpoint"] = str(adapter.resolve_checkpoint(cfg.init_from).resolve())
+        else:
+            handle = adapter.build_policy(cfg.policy, dataset.meta.features, stats, seed=cfg.seed, device=device)
+    except (adapter.PolicyCheckpointError, ValueError) as err:
+        raise UserError(str(err)) from err
+    if cfg.lora.enabled:
+        handle.attach_lora(cfg.lora.r, cfg.lora.alpha, cfg.lora.dropout,
+                           cfg.lora.target_modules or adapter.DEFAULT_LORA_TARGETS)
+    policy = handle.policy
+    policy.train()
+    params = [p for p in policy.parameters() if p.requires_grad]
+    names = [n for n, p in policy.named_parameters() if p.requires_grad]
+    o = cfg.optim
+    optimizer = torch.optim.AdamW(params, lr=o.lr, betas=(o.beta1, o.beta2), eps=o.eps, weight_decay=o.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(o, cfg.steps))
+    loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
+                                         num_workers=cfg.num_workers,
+                                         generator=torch.Generator().manual_seed(cfg.seed))
+    if len(loader) == 0:
+        raise UserError(f"dataset_root={cfg.dataset_root}: {len(dataset)} frames < batch_size={cfg.batch_size}")
+    model, optimizer, loader, scheduler = accelerator.prepare(policy, optimizer, loader, scheduler)
+
+    step, seen = 0, set()
+    last = _last_checkpoint(out)
+    if cfg.resume and last is not None:
+        step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler)
+        _truncate_metrics(out / METRICS, step)
+    run_info = {"train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
+                "trainable_parameters": sum(p.numel() for p in params),
+                "total_parameters": handle.num_parameters(), "resumed_from_step": step}
+    if accelerator.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        save_resolved(cfg, out)
+
+    bar = tqdm(total=cfg.steps, initial=step, desc=f"{'finetune' if cfg.lora.enabled else 'train'}",
+               disable=not accelerator.is_local_main_process, dynamic_ncols=True)
+    t0, window_loss, window_n = time.perf_counter(), 0.0, 0
+    epoch = step // len(loader)
+    stop_at = min(cfg.steps, step + cfg.max_steps_this_run) if cfg.max_steps_this_run else cfg.steps
+    while step < stop_at:
+        loader.set_epoch(epoch)
+        skip = step - epoch * len(loader)
+        batches = accelerator.skip_first_batches(loader, skip) if skip else loader
+        for raw in batches:
+            seen.update(int(e) for e in raw["episode_index"].tolist())
+            batch = handle.preprocess(batch_for_policy(raw, handle.cameras))
+            with accelerator.accumulate(model):
+                loss, _ = model(batch)
+                accelerator.backward(loss)
+                if o.grad_clip_norm > 0:
+                    accelerator.clip_grad_norm_(params, o.grad_clip_norm)
+                optimizer.step()
+                scheduler.step()
+                optimizer.zero_grad(set_to_none=True)
+            step += 1
+            window_loss, window_n = window_loss + float(loss.detach()), window_n + 1
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                mean = accelerator.gather(torch.tensor([window_loss / window_n], device=accelerator.device)).mean()
+                record = {"step": step, "loss": float(mean), "lr": scheduler.get_last_lr()[0],
+                          "elapsed_s": round(time.perf_counter() - t0, 3)}
+                bar.set_postfix(loss=f"{record['loss']:.4f}")
+                if accelerator.is_main_process:
+                    with open(out / METRICS, "a") as f:
+                        f.write(json.dumps(record) + "\n")
+                window_loss, window_n = 0.0, 0
+            if step % cfg.save_every == 0 or step == stop_at:
+                accelerator.wait_for_everyone()
+                if accelerator.is_main_process:
+                    _save_checkpoint(out, step, policy, names, optimizer, scheduler, seen, cfg.keep_checkpoints)
+            if step >= stop_at:
+                break
+        epoch += 1
+    bar.close()
+    accelerator.wait_for_everyone()
+    if step < cfg.steps:
+        return out / CHECKPOINTS / f"step_{step:08d}"
+    final = out / "final"
+    if accelerator.is_main_process:
+        policy.eval()
+        run_info["episodes_seen"] = sorted(seen)
+        with atomic_dir(final, overwrite=True) as tmp:
+            adapter.save_policy(handle, tmp, extra={"training": run_info})
+            save_resolved(cfg, tmp)
+        atomic_write_json(out / "run.json", run_info)
+        mark_done(out, {"final": "final", "steps": step, "seed": cfg.seed})
+    return final
+
+
+def _seed_everything(seed: int) -> None:
+    import numpy as np
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _rng_state() -> dict:
+    import numpy as np
+    import torch
+
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def _set_rng_state(state: dict) -> None:
+    import numpy as np
+    import torch
+
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _save_checkpoint(out: Path, step: int, policy, names, optimizer, scheduler, seen, keep: int) -> Path:
+    import torch
+    from safetensors.torch import save_file
+
+    from eventvla.io import atomic_dir, atomic_write_json
+
+    root = out / CHECKPOINTS
+    target = root / f"step_{step:08d}"
+    params = dict(policy.named_parameters())
+    with atomic_dir(target, overwrite=True) as tmp:
+        save_file({n: params[n].detach().cpu().contiguous() for n in names}, str(tmp / "trainable.safetensors"))
+        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": _rng_state()},
+                   tmp / "training_state.pt")
+        atomic_write_json(tmp / "state.json", {"step": step, "episodes_seen": sorted(seen)})
+    atomic_write_json(root / LAST, {"checkpoint": target.name, "step": step})
+    for old in sorted(root.glob("step_*"))[:-keep]:
+        shutil.rmtree(old, ignore_errors=True)
+    return target
+
+
+def _last_checkpoint(out: Path) -> Path | None:
+    pointer = out / CHECKPOINTS / LAST
+    if not pointer.is_file():
+        return None
+    path = out / CHECKPOINTS / json.loads(pointer.read_text())["checkpoint"]
+    return path if (path / "state.json").is_file() else None
+
+
+def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[int, set]:
+    import torch
+    from safetensors.torch import load_file
+
+    from eventvla.cli.common import UserError
+
+    weights = load_file(str(path / "trainable.safetensors"))
+    if sorted(weights) != sorted(names):
+        raise UserError(f"{path}: its trainable parameters do not match this run's (LoRA/variant changed?); "
+                        "use a new output_dir or resume=false")
+    params = dict(policy.named_parameters())
+    with torch.no_grad():
+        for n, w in weights.items():
+            params[n].copy_(w.to(params[n].device))
+    state = torch.load(path / "training_state.pt", weights_only=False)
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    _set_rng_state(state["rng"])
+    meta = json.loads((path / "state.json").read_text())
+    return int(meta["step"]), set(meta.get("episodes_seen", []))
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    if path.is_file():
+        lines = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+        path.write_text("".join(ln + "\n" for ln in lines))

@@ -1,0 +1,117 @@
+"""train-base and finetune on a real tiny LeRobotDataset: loss, resume, episode set, offline reload."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from eventvla.config import load_config
+from eventvla.episodes import read_episode_infos
+from eventvla.policy.adapter import load_policy
+from eventvla.policy.train import TrainConfig, train
+
+HERE = Path(__file__).resolve().parent
+FAST = ["policy.device=cpu", "batch_size=4", "log_every=1", "num_workers=0"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from eventvla.policy.synthetic import make_synthetic_dataset
+
+    torch.set_num_threads(2)
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "dataset", n_static=4, n_dynamic=2, frames=40)
+
+
+def _metrics(run):
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dataset, tmp_path):
+    base = tmp_path / "base"
+    train(load_config("train_base", TrainConfig, [
+        *FAST, f"dataset_root={dataset}", f"output_dir={base}", "steps=8", "save_every=4",
+        "optim.lr=3e-3", "optim.warmup_steps=1"]))
+    losses = [m["loss"] for m in _metrics(base)]
+    assert len(losses) == 8
+    assert sum(losses[-2:]) < sum(losses[:2])
+    assert (base / "_SUCCESS").is_file() and (base / "final" / "eventvla.json").is_file()
+
+    run = tmp_path / "finetune"
+    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", f"init_from={base}", "steps=4",
+            "save_every=2", "heldout_episodes=1", "lora.r=4", "lora.alpha=8"]
+    stopped = train(load_config("finetune", TrainConfig, [*args, "max_steps_this_run=2"]))
+    assert stopped.name == "step_00000002" and not (run / "final").exists()
+    assert json.loads((run / "checkpoints" / "last.json").read_text())["step"] == 2
+    final = train(load_config("finetune", TrainConfig, args))
+    meta = json.loads((final / "eventvla.json").read_text())
+    assert meta["training"]["resumed_from_step"] == 2
+    assert [m["step"] for m in _metrics(run)] == [1, 2, 3, 4]
+    assert meta["kind"] == "lora" and (final / "adapter_model.safetensors").is_file()
+    assert 0 < meta["training"]["trainable_parameters"] < meta["training"]["total_parameters"] / 5
+
+    # Only static episodes, minus the held-out one, were used.
+    infos = read_episode_infos(dataset)
+    static = sorted(e.episode_index for e in infos if e.condition == "static")
+    assert meta["training"]["train_episodes"] == static[:-1]
+    assert meta["training"]["heldout_episodes"] == static[-1:]
+    assert set(meta["training"]["episodes_seen"]) <= set(static[:-1])
+
+    # The adapter reloads in a fresh, offline process and predicts the same chunk for the same noise.
+    policy = load_policy(run, expect_variant="tiny", device="cpu")
+    ds = _frames(dataset)
+    expected = policy.predict_chunk(policy.make_batch(ds), policy.flow_noise([11, 12])).actions
+    torch.save(expected, tmp_path / "expected.pt")
+    code = (f"import sys, torch; sys.path.insert(0, r'{HERE}'); from test_train import _frames;"
+            "from eventvla.policy.adapter import load_policy;"
+            f"p = load_policy(r'{run}', device='cpu'); fr = _frames(r'{dataset}');"
+            "a = p.predict_chunk(p.make_batch(fr), p.flow_noise([11, 12])).actions;"
+            f"print('MAXDIFF', float((a - torch.load(r'{tmp_path / 'expected.pt'}')).abs().max()))")
+    env = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin"}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=180)
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("MAXDIFF")]
+    assert line, res.stderr[-3000:]
+    assert float(line[0].split()[1]) == 0.0
+
+
+def _frames(root):
+    from eventvla.policy.data import open_dataset
+
+    ds = open_dataset(root, [0], chunk_size=50, with_chunks=False)
+    return [ds[0], ds[10]]
+
+
+def test_lora_without_a_base_is_refused(dataset, tmp_path):
+    from eventvla.cli.common import UserError
+
+    with pytest.raises(UserError, match="init_from"):
+        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", "init_from=",
+                                                    f"output_dir={tmp_path / 'x'}"]))
+
+
+def test_finetune_from_another_variant_fails_clearly(dataset, tmp_path):
+    from eventvla.cli.common import UserError
+
+    base = tmp_path / "base"
+    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_root={dataset}", f"output_dir={base}",
+                                                  "steps=1", "save_every=1"]))
+    with pytest.raises(UserError, match="variant is 'tiny', expected 'pi05'"):
+        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", f"init_from={base}",
+                                                    "policy=pi05", "policy.device=cpu", f"output_dir={tmp_path / 'f'}"]))
+
+
+def test_pi05_variant_builds_on_meta_with_lora():
+    from policy_helpers import FEATURES
+
+    from eventvla.policy.adapter import build_policy
+    from eventvla.policy.variants import PolicyConfig
+
+    handle = build_policy(PolicyConfig(variant="pi05", image_size=224, dtype="bfloat16"), FEATURES, device="meta")
+    total = handle.num_parameters()
+    trainable = handle.attach_lora(r=16, alpha=32)
+    print(f"pi05 parameters {total:,}; LoRA r=16 trainable {trainable:,}")
+    assert 3.5e9 < total < 4.5e9
+    assert 1e6 < trainable < 0.02 * total
+    assert handle.feature_shape == (2, 256, 2048)
