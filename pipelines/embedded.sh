@@ -58,7 +58,7 @@ stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate "${CALIBRATE[@]}" deco
   events_dir="$RUN/events" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
 stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$RUN/finetune/final" decoder_dir="$RUN/decoder" \
   thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
-stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCHMARK[@]}" bundle="$RUN/bundle" \
-  policy="$RUN/finetune/final" output_dir="$RUN/benchmark"
+stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCHMARK[@]}" bundle_dir="$RUN/bundle" \
+  policy_dir="$RUN/finetune/final" output_dir="$RUN/benchmark"
 # The report is cheap and always rebuilt from whatever the stages left.
 $EV report run_dir="$RUN"
