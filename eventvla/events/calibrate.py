@@ -60,7 +60,9 @@ class CalibrateConfig:
         chunk_size: H; 0 = from the events manifest.
         delay_steps: d (inference latency in control steps); 0 = from the events manifest.
         fps: Control / camera rate used when the events manifest records none.
-        anchor_stride: Score the pairs of every n-th anchor (1 = all pairs; larger is faster).
+        anchor_stride: Threshold on the static pairs of every n-th anchor (1 = all pairs).
+        dynamic_anchor_stride: Dynamic episodes' pairs (figures and tables only) of every n-th anchor;
+            dynamic episodes outnumber static ones 4:1 in the paper's protocol, so this bounds the cost.
         batch_size: Pairs per decoder forward pass.
         hist_bins: Histogram bins of the score-distribution figures.
         threads: torch CPU threads.
@@ -79,6 +81,7 @@ class CalibrateConfig:
     delay_steps: int = 0
     fps: float = 30.0
     anchor_stride: int = 1
+    dynamic_anchor_stride: int = 3
     batch_size: int = 512
     hist_bins: int = 40
     threads: int = 2
@@ -240,8 +243,8 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
     if cfg.held_out_only and held_out is None:
         warnings.append(f"{cfg.decoder_dir}: no train/validation split in the decoder metadata; using all episodes")
 
-    def score(episodes: list[int]) -> dict[str, np.ndarray]:
-        pairs = load_pairs(store, episodes, cfg.anchor_stride)
+    def score(episodes: list[int], stride: int) -> dict[str, np.ndarray]:
+        pairs = load_pairs(store, episodes, stride)
         pairs["pred"] = predict_pairs(model, store, pairs["episode_index"], pairs["anchor_frame"],
                                       pairs["current_frame"], cfg.batch_size)
         return pairs
@@ -254,16 +257,16 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
         if warning:
             warnings.append(warning)
             log.warning(warning)
-        static = score(static_eps)
+        static = score(static_eps, cfg.anchor_stride)
         threshold = percentile_threshold(static["pred"], cfg.percentile)
         dyn_all = sorted(i for i, e in by_index.items() if e["task"] == task and e["condition"] == "dynamic")
         dyn_eps = [i for i in dyn_all if held_out is None or i in held_out] or dyn_all
-        dynamic = score(dyn_eps)
+        dynamic = score(dyn_eps, cfg.dynamic_anchor_stride)
         entries[task] = {"threshold": threshold, "n_static_pairs": int(len(static["pred"])),
                          "n_static_episodes": len(static_eps), "static_episodes": static_eps, "source": source,
                          "warning": warning,
                          "label_threshold": percentile_threshold(static["score"], cfg.percentile),
-                         "anchor_stride": cfg.anchor_stride}
+                         "anchor_stride": cfg.anchor_stride, "dynamic_episodes": dyn_eps}
         distributions[task] = {"static": static, "dynamic": dynamic}
         sims[task] = _simulate_task(model, store, static_eps, dyn_eps, by_index, threshold, H, d, fps, cfg)
 

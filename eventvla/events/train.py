@@ -126,26 +126,35 @@ def split_episodes(episodes: list[dict], val_fraction: float, seed: int) -> dict
     return {"train": sorted(train), "val": sorted(val)}
 
 
-def load_pairs(store, episodes: list[int], anchor_stride: int = 1) -> dict[str, np.ndarray]:
+PAIR_COLUMNS = ("episode_index", "anchor_frame", "current_frame", "k", "score", "task", "condition")
+_STRING_COLUMNS = ("task", "condition")
+
+
+def load_pairs(store, episodes: list[int], anchor_stride: int = 1,
+               columns: tuple[str, ...] = PAIR_COLUMNS) -> dict[str, np.ndarray]:
     """The index columns of the pairs of ``episodes`` (no features), optionally every n-th anchor.
 
+    Args:
+        store: An :class:`~eventvla.events.shards.EventStore`.
+        episodes: Episode indices.
+        anchor_stride: Keep the pairs whose anchor frame is a multiple of this.
+        columns: Columns to return (the string columns ``task``/``condition`` are the costly ones).
+
     Returns:
-        Columns ``episode_index, anchor_frame, current_frame, k, score`` (numpy) and ``task``,
-        ``condition`` (object arrays).
+        Column name -> numpy array (object arrays for ``task`` and ``condition``).
     """
-    names = ("episode_index", "anchor_frame", "current_frame", "k", "score", "task", "condition")
-    cols: dict[str, list] = {n: [] for n in names}
-    if episodes:
-        for batch in store.iter_pairs(episodes=episodes):
-            anchor = batch.column("anchor_frame").to_numpy()
-            keep = anchor % anchor_stride == 0 if anchor_stride > 1 else slice(None)
-            for n in names:
-                values = batch.column(n)
-                cols[n].append(np.asarray(values.to_pylist() if n in ("task", "condition")
-                                          else values.to_numpy(), dtype=object if n in ("task", "condition")
-                                          else None)[keep])
-    return {n: np.concatenate(v) if v else np.zeros(0, dtype=object if n in ("task", "condition")
-                                                     else np.float32) for n, v in cols.items()}
+    cols: dict[str, list] = {n: [] for n in columns}
+    for batch in store.iter_pairs(episodes=episodes) if episodes else ():
+        keep = None
+        if anchor_stride > 1:
+            keep = batch.column("anchor_frame").to_numpy() % anchor_stride == 0
+        for n in columns:
+            values = batch.column(n)
+            arr = (np.asarray(values.to_pylist(), dtype=object) if n in _STRING_COLUMNS
+                   else values.to_numpy())
+            cols[n].append(arr if keep is None else arr[keep])
+    return {n: np.concatenate(v) if v else np.zeros(0, dtype=object if n in _STRING_COLUMNS else np.float32)
+            for n, v in cols.items()}
 
 
 def gather_features(store, episodes: np.ndarray, frames: np.ndarray):
@@ -192,16 +201,19 @@ def event_pair_mask(pairs: dict[str, np.ndarray], episodes: list[dict], delay_fr
     return mask
 
 
+_TRAIN_COLUMNS = ("episode_index", "anchor_frame", "current_frame", "score")
+
+
 def _batches(store, episodes: list[int], cfg: TrainDecoderConfig, epoch: int) -> Iterator[dict[str, np.ndarray]]:
     """One epoch of training batches (index columns only), reproducible from (seed, epoch)."""
     rng = np.random.default_rng([cfg.seed, epoch])
     order = [episodes[i] for i in rng.permutation(len(episodes))]
     for g in range(0, len(order), cfg.shuffle_episodes):
-        pairs = load_pairs(store, order[g:g + cfg.shuffle_episodes])
+        pairs = load_pairs(store, order[g:g + cfg.shuffle_episodes], columns=_TRAIN_COLUMNS)
         perm = rng.permutation(len(pairs["score"]))
         for s in range(0, len(perm), cfg.batch_size):
             idx = perm[s:s + cfg.batch_size]
-            yield {n: pairs[n][idx] for n in ("episode_index", "anchor_frame", "current_frame", "score")}
+            yield {n: pairs[n][idx] for n in _TRAIN_COLUMNS}
 
 
 # ------------------------------------------------------------------------------------------ loss
@@ -318,7 +330,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
     split = split_episodes(store.episodes, cfg.val_fraction, cfg.seed)
     if not split["train"]:
         raise DecoderError(f"{cfg.events_dir}: no episodes to train on")
-    train_scores = load_pairs(store, split["train"])["score"]
+    train_scores = load_pairs(store, split["train"], columns=("score",))["score"]
     if len(train_scores) == 0:
         raise DecoderError(f"{cfg.events_dir}: the training episodes have no pairs")
     n_cams, tokens, width = store.feature_shape

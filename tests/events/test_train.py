@@ -31,8 +31,8 @@ def events(tmp_path_factory):
 
 
 def _cfg(events, out, **kw):
-    base = dict(events_dir=str(events), output_dir=str(out), steps=60, batch_size=64, eval_every=30,
-                checkpoint_every=30, warmup_steps=10, reaction_delay_s=fx.REACT / 30, decoder=SMALL,
+    base = dict(events_dir=str(events), output_dir=str(out), steps=40, batch_size=32, eval_every=20,
+                checkpoint_every=20, warmup_steps=10, reaction_delay_s=fx.REACT / 30, decoder=SMALL,
                 progress=False, val_anchor_stride=1)
     return TrainDecoderConfig(**{**base, **kw})
 
@@ -81,7 +81,7 @@ def test_trains_on_shards_learns_and_writes_artifacts(events, tmp_path):
                  "config.yaml", "checkpoints/last.pt", "_SUCCESS"):
         assert (out / name).is_file(), name
     lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [m["step"] for m in lines] == [30, 60]
+    assert [m["step"] for m in lines] == [20, 40]
     for key in ("val_loss", "mae_log", "rmse_log", "spearman", "auroc_event_vs_static", "n_event_pairs"):
         assert np.isfinite(metrics[key]), key
     assert metrics["n_event_pairs"] > 0 and metrics["n_static_pairs"] > 0
@@ -103,15 +103,15 @@ def test_trains_on_shards_learns_and_writes_artifacts(events, tmp_path):
 
 def test_interrupted_run_resumes_to_the_same_weights(events, tmp_path):
     train_decoder(_cfg(events, tmp_path / "once"))
-    first = train_decoder(_cfg(events, tmp_path / "twice", max_steps_per_run=30))
+    first = train_decoder(_cfg(events, tmp_path / "twice", max_steps_per_run=20))
     assert first["complete"] is False and not (tmp_path / "twice" / "_SUCCESS").exists()
-    train_decoder(_cfg(events, tmp_path / "twice", max_steps_per_run=30))
+    train_decoder(_cfg(events, tmp_path / "twice", max_steps_per_run=20))
     a, _, _ = load_decoder(tmp_path / "once")
     b, _, _ = load_decoder(tmp_path / "twice")
     for (name, pa), (_, pb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         torch.testing.assert_close(pa, pb, rtol=0, atol=1e-6, msg=name)
     steps = [json.loads(x)["step"] for x in (tmp_path / "twice" / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [30, 60]
+    assert steps == [20, 40]
 
 
 def test_resume_with_another_config_is_refused(events, tmp_path):
