@@ -61,6 +61,7 @@ def load_config[T](command: str, schema: type[T], overrides: list[str] | tuple[s
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
             composed = compose(config_name=command, overrides=list(overrides))
+        _writable(composed)  # dict-valued fields come back read-only from Hydra's merge
         return OmegaConf.to_object(composed)
     except (HydraException, OmegaConfBaseException) as err:
         raise ConfigError(f"config '{command}': {_describe(err)}") from err
