@@ -130,3 +130,11 @@ def test_bad_values_name_the_key(tmp_path):
         validate(_cfg(tmp_path, format="zip"))
     with pytest.raises(ValueError, match="task"):
         validate(_cfg(tmp_path, task="juggle"))
+
+
+def test_a_truncated_bag_is_not_complete(recorded, tmp_path):
+    stem, _ = recorded
+    data = Path(str(stem) + ".bag").read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    assert is_complete(str(stem) + ".bag") and not is_complete(cut)
