@@ -243,10 +243,10 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
     if cfg.held_out_only and held_out is None:
         warnings.append(f"{cfg.decoder_dir}: no train/validation split in the decoder metadata; using all episodes")
 
-    def score(episodes: list[int], stride: int) -> dict[str, np.ndarray]:
+    def score(episodes: list[int], stride: int, desc: str) -> dict[str, np.ndarray]:
         pairs = load_pairs(store, episodes, stride)
         pairs["pred"] = predict_pairs(model, store, pairs["episode_index"], pairs["anchor_frame"],
-                                      pairs["current_frame"], cfg.batch_size)
+                                      pairs["current_frame"], cfg.batch_size, desc=desc)
         return pairs
 
     tasks = sorted({e["task"] for e in store.episodes})
@@ -257,11 +257,11 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
         if warning:
             warnings.append(warning)
             log.warning(warning)
-        static = score(static_eps, cfg.anchor_stride)
+        static = score(static_eps, cfg.anchor_stride, f"{task} static")
         threshold = percentile_threshold(static["pred"], cfg.percentile)
         dyn_all = sorted(i for i, e in by_index.items() if e["task"] == task and e["condition"] == "dynamic")
         dyn_eps = [i for i in dyn_all if held_out is None or i in held_out] or dyn_all
-        dynamic = score(dyn_eps, cfg.dynamic_anchor_stride)
+        dynamic = score(dyn_eps, cfg.dynamic_anchor_stride, f"{task} dynamic")
         entries[task] = {"threshold": threshold, "n_static_pairs": int(len(static["pred"])),
                          "n_static_episodes": len(static_eps), "static_episodes": static_eps, "source": source,
                          "warning": warning,

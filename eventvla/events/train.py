@@ -166,14 +166,20 @@ def gather_features(store, episodes: np.ndarray, frames: np.ndarray):
 
 
 def predict_pairs(model, store, episodes: np.ndarray, anchors: np.ndarray, currents: np.ndarray,
-                  batch_size: int = 512) -> np.ndarray:
-    """Decoder scores (label units) of pairs given as index columns, in batches, under no_grad."""
+                  batch_size: int = 512, desc: str | None = None) -> np.ndarray:
+    """Decoder scores (label units) of pairs given as index columns, in batches, under no_grad.
+
+    Args:
+        desc: Show a tqdm progress bar with this label (None = no bar).
+    """
     import torch
+    from tqdm import tqdm
 
     out = np.zeros(len(anchors), dtype=np.float64)
     model.eval()
+    starts = range(0, len(anchors), batch_size)
     with torch.no_grad():
-        for s in range(0, len(anchors), batch_size):
+        for s in tqdm(starts, desc=desc, disable=desc is None, leave=False):
             sl = slice(s, s + batch_size)
             out[sl] = model(gather_features(store, episodes[sl], anchors[sl]),
                             gather_features(store, episodes[sl], currents[sl])).double().numpy()
