@@ -62,6 +62,12 @@ def test_pairs_and_features_cover_every_anchor_and_frame_once(reference, tiny_ch
     # Every frame of a labelled episode has features, including the never-anchor tail.
     assert store.episode_features(1).shape == (LENGTHS[1], 2, 16, 64)
     assert (out / "_SUCCESS").is_file() and (out / "config.yaml").is_file()
+    from datasets import load_dataset
+
+    from eventvla.events.shards import shard_paths
+
+    hf = load_dataset("parquet", data_files=shard_paths(out, "pairs"), split="train", cache_dir=str(out.parent / "hf"))
+    assert len(hf) == store.num_pairs and set(hf.column_names) >= {"anchor_frame", "current_frame", "k", "score"}
 
 
 def test_fast_build_equals_literal_build(reference, tiny_dataset, tiny_checkpoint, tmp_path):
