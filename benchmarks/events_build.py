@@ -151,6 +151,7 @@ def main() -> None:
     }
     res["ratios"] = {"fast_over_baseline_wall": min(fast_s) / min(base_s),
                      "per_pair_storage_over_events_dir_bytes": naive_bytes / events_bytes}
+    print(json.dumps(res, indent=2), flush=True)  # the literal run below is long: report what is known
     if not args.skip_literal:
         t = time.perf_counter()
         build_events(cfg(work / "literal", literal=True))
@@ -164,7 +165,7 @@ def main() -> None:
                               "literal_over_fast_wall": lit["wall_s"] / min(fast_s)})
         a, b = store.pairs(), EventStore(work / "literal").pairs()
         res["max_abs_label_diff_fast_vs_literal"] = float(np.abs(a["score"].to_numpy() - b["score"].to_numpy()).max())
-    print(json.dumps(res, indent=2))
+        print(json.dumps(res, indent=2))
 
 
 def gpu_pi05(args) -> None:
