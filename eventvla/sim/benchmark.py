@@ -97,17 +97,29 @@ class TrialJob:
 # ----------------------------------------------------------------------------- running trials
 
 
+def _bundle_meta(cfg: Any) -> dict:
+    meta_path = Path(cfg.bundle_dir) / "bundle.json"
+    try:
+        return json.loads(meta_path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{meta_path}: cannot read the bundle ({err}); write one with `eventvla export`") from err
+
+
 def fingerprint(cfg: Any) -> str:
     """What fixes a trial besides its (method, setting, trial): the bundle's files, the policy, the seed,
     the time limit and the delay (read from bundle.json, no model load)."""
-    meta_path = Path(cfg.bundle_dir) / "bundle.json"
-    try:
-        files = json.loads(meta_path.read_text()).get("files_sha256")
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{meta_path}: cannot read the bundle ({err}); write one with `eventvla export`") from err
-    doc = {"bundle": files, "policy": str(Path(cfg.policy_dir).resolve()), "seed": cfg.seed,
-           "time_limit_s": float(cfg.time_limit_s), "delay_steps": cfg.delay_steps}
+    doc = {"bundle": _bundle_meta(cfg).get("files_sha256"), "policy": str(Path(cfg.policy_dir).resolve()),
+           "seed": cfg.seed, "time_limit_s": float(cfg.time_limit_s), "delay_steps": cfg.delay_steps}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _check_thresholds(cfg: Any, jobs: list[TrialJob]) -> None:
+    """The event method needs each setting's task calibrated in the bundle: fail before any worker starts."""
+    tasks = _bundle_meta(cfg).get("thresholds", {}).get("tasks", {})
+    missing = sorted({SETTINGS[j.setting][0] for j in jobs if j.method == "event"} - set(tasks))
+    if missing:
+        raise ValueError(f"{Path(cfg.bundle_dir) / 'bundle.json'}: no event threshold for task(s) {missing} "
+                         f"(calibrated: {sorted(tasks)}); calibrate them or drop method 'event' for those settings")
 
 
 _WORKER: dict[str, Any] = {}
@@ -160,6 +172,7 @@ def run_jobs(cfg: Any, jobs: list[TrialJob], workers: int = 1) -> list[dict]:
     from tqdm import tqdm
 
     digest = fingerprint(cfg)
+    _check_thresholds(cfg, jobs)
     todo = _pending(cfg, jobs, digest)
     if todo and (workers <= 1 or len(todo) == 1):
         _init_worker(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads)

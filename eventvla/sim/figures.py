@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 SETTING_COLOURS = {"static_obstacle": "#4C72B0", "dynamic_obstacle": "#DD8452", "moving_target": "#55A868"}
+CAUSE_COLOURS = {"initial": "#1F77B4", "gap": "#7F7F7F", "event": "#D62728"}
 SETTING_LABELS = {"static_obstacle": "Task 1 static obstacle", "dynamic_obstacle": "Task 1 dynamic obstacle",
                   "moving_target": "Task 2 moving target"}
 
@@ -63,7 +64,8 @@ def aggregate_bars(cells: dict[str, dict[str, dict]], methods: list[str], settin
 
 
 def execution_horizon(records: dict[str, dict], path: Path | str) -> Path:
-    """Executed actions per chunk against the chunk's arrival time, one panel per method's trial."""
+    """Executed actions per chunk over time, one panel per method's trial: each chunk is a bar from its
+    arrival to the next arrival whose height is the number of its actions that were executed."""
     from eventvla.sim.replay import METHOD_LABELS
 
     plt = _plt()
@@ -73,17 +75,20 @@ def execution_horizon(records: dict[str, dict], path: Path | str) -> Path:
         hz = rec["scheduler"]["control_hz"]
         chunks = [c for c in rec["chunks"] if c["arrival_tick"] is not None]
         xs = [c["arrival_tick"] / hz for c in chunks]
+        ends = xs[1:] + [rec["steps"] / hz]  # a chunk lives until the next one arrives
         ys = [c["executed"] for c in chunks]
-        ax.step(xs, ys, where="post", color="#333333", linewidth=1)
-        ev = [(x, y) for x, y, c in zip(xs, ys, chunks, strict=True) if c["cause"] == "event"]
-        if ev:
-            ax.scatter(*zip(*ev, strict=True), color="#D62728", s=10, zorder=3, label="event")
+        colours = [CAUSE_COLOURS.get(c["cause"], "#777777") for c in chunks]
+        widths = [max(e - x, 1.0 / hz) for x, e in zip(xs, ends, strict=True)]
+        bars = ax.bar(xs, ys, width=widths, align="edge", color=colours, edgecolor="white", linewidth=0.4)
+        if bars:
+            bars[-1].set_alpha(0.4)  # the last chunk is cut by the end of the trial
         for p in rec["perturbations"]:
             ax.axvline(p["t"], color="#FF9F1C", linewidth=0.8, alpha=0.8)
         ax.set_ylabel(METHOD_LABELS.get(method, method), rotation=0, ha="right", va="center", fontsize=7)
         ax.set_ylim(0, max([rec["scheduler"]["horizon"], *ys]) + 2)
         ax.tick_params(labelsize=7)
-    axes[-1, 0].set_xlabel("time (s): chunk arrival; orange = perturbation, red = event-triggered chunk")
+    axes[-1, 0].set_xlabel("time (s); bar = one chunk from its arrival to the next (height: actions executed); "
+                           "red = event-triggered, grey = gap, orange line = perturbation", fontsize=7)
     first = next(iter(records.values()))
     fig.suptitle(f"Executed actions per chunk ({first['setting']}, trial {first['trial']})", fontsize=9)
     return _save(fig, path)

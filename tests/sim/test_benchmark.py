@@ -4,6 +4,7 @@ from spawned workers and a serial run)."""
 
 import csv
 import json
+import shutil
 
 import pytest
 from replay_fixtures import run_dir  # noqa: F401  (session fixture)
@@ -80,3 +81,14 @@ def test_benchmark_cli_rejects_unknown_method(run_dir, tmp_path):  # noqa: F811
     res = CliRunner().invoke(app, ["benchmark", "--bundle", str(run_dir / "bundle"), "-o", str(tmp_path / "b"),
                                    "methods=[event,ours]"])
     assert res.exit_code == 1 and "unknown method 'ours'" in res.output
+
+
+def test_benchmark_refuses_an_uncalibrated_task_before_running(run_dir, tmp_path):  # noqa: F811
+    bundle = tmp_path / "bundle"
+    shutil.copytree(run_dir / "bundle", bundle)
+    meta = json.loads((bundle / "bundle.json").read_text())
+    meta["thresholds"]["tasks"].pop("moving_target")
+    (bundle / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"no event threshold for task\(s\) \['moving_target'\]"):
+        benchmark(tiny(run_dir, tmp_path / "b", bundle_dir=str(bundle), settings=["moving_target"]))
+    assert not (tmp_path / "b" / "trials").exists()
