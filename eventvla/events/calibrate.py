@@ -8,12 +8,13 @@ episodes are used and a warning is recorded in ``thresholds.json``. A task witho
 episode is an error.
 
 Runtime simulation (:func:`simulate_episode`, one held-out episode at a time, decoder scores from
-stored features, no policy): an inference is anchored at frame 0; its chunk arrives ``d`` steps
-later, and the estimator then scores (anchor, frame anchor + k) for k = d + e, d + 2e, ... <= H - d
-(e = ``estimator_every``, 2 = 15 Hz at 30 Hz; estimation never overlaps inference). The
-:class:`~eventvla.events.trigger.EventTrigger` rule fires on ``consecutive`` exceedances: the
-firing frame becomes the next anchor. Without an event the next anchor is ``anchor + H - d`` (the
-largest stall-free gap). Reported: false triggers per minute on static episodes and, per
+stored features, no policy, the timing of ``eventvla.runtime.loop``): an inference starts from
+frame a (the anchor, a = 0 first); its chunk arrives d steps later, and from that arrival the
+estimator scores (anchor, frame a + k) every e = ``estimator_every`` steps, k = d, d + e, ... < H
+(estimation never overlaps inference). The :class:`~eventvla.events.trigger.EventTrigger` rule
+fires on ``consecutive`` exceedances in a row: an inference starts at once from that frame, the
+next anchor. Without an event the next inference starts H - d steps after the arrival (the
+largest stall-free gap), i.e. at a + H. Reported: false triggers per minute on static episodes and, per
 perturbation frame p of a dynamic episode, the delay to the first trigger after p (and to the first
 new inference of any kind, which is when the policy sees the change).
 
@@ -139,11 +140,12 @@ def static_episodes_for(episodes: list[dict], task: str, held_out: set[int] | No
 
 
 def evaluation_offsets(chunk_size: int, delay_steps: int, estimator_every: int) -> list[int]:
-    """Steps after an anchor at which the estimator runs: d + e, d + 2e, ... <= H - d."""
-    if estimator_every < 1 or chunk_size - 2 * delay_steps < 1:
+    """Steps after an anchor at which the estimator runs: from the chunk's arrival (d) every e steps,
+    before the scheduled next inference at H: d, d + e, ... < H."""
+    if estimator_every < 1 or not 0 < delay_steps < chunk_size:
         raise CalibrationError(f"estimator_every={estimator_every}, H={chunk_size}, d={delay_steps}: "
-                               "expected estimator_every >= 1 and H - d > d")
-    return list(range(delay_steps + estimator_every, chunk_size - delay_steps + 1, estimator_every))
+                               "expected estimator_every >= 1 and 0 < d < H")
+    return list(range(delay_steps, chunk_size, estimator_every))
 
 
 def simulate_episode(score_fn: Callable[[int, np.ndarray], np.ndarray], num_frames: int, threshold: float,
@@ -182,7 +184,7 @@ def simulate_episode(score_fn: Callable[[int, np.ndarray], np.ndarray], num_fram
             sim.triggers.append(fired)
             anchor = fired
         else:
-            anchor += chunk_size - delay_steps
+            anchor += chunk_size  # arrival at anchor + d, then H - d steps of the chunk
     return sim
 
 

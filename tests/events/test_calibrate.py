@@ -53,9 +53,9 @@ def test_two_consecutive_rule_golden_values():
 
 
 def test_estimator_offsets_follow_the_schedule():
-    # H = 50, d = 5, 15 Hz: evaluations from the chunk's arrival (d) every 2 steps up to H - d.
-    assert evaluation_offsets(50, 5, 2) == list(range(7, 46, 2))
-    assert evaluation_offsets(10, 2, 2) == [4, 6, 8]
+    # H = 50, d = 5, 15 Hz: from the chunk's arrival (k = d) every 2 steps until the next inference at H.
+    assert evaluation_offsets(50, 5, 2) == list(range(5, 50, 2))
+    assert evaluation_offsets(10, 2, 2) == [2, 4, 6, 8]
 
 
 def test_simulated_runtime_golden_episode():
@@ -64,13 +64,13 @@ def test_simulated_runtime_golden_episode():
         return np.where((frames >= 11) & (anchor < 11), 1.0, 0.0)
 
     sim = simulate_episode(score_fn, num_frames=30, threshold=0.5, chunk_size=10, delay_steps=2)
-    # Anchor 0: frames 4,6,8 low -> scheduled re-anchor at 0 + H - d = 8; anchor 8: frames 12, 14 high
-    # -> trigger at 14, re-anchor there; 14 + 8 = 22; 22 + 8 = 30 is past the end.
-    assert sim.anchors == [0, 8, 14, 22]
+    # Anchor 0: frames 2,4,6,8 low -> scheduled inference at 0 + H = 10; anchor 10: frames 12, 14 high
+    # -> trigger at 14, inference from there; 14 + 10 = 24; 24: frames 26, 28; 34 is past the end.
+    assert sim.anchors == [0, 10, 14, 24]
     assert sim.triggers == [14]
-    assert sim.evaluations == 3 + 2 + 3 + 2
-    delays = perturbation_delays(sim, [10], 30)
-    assert delays == [{"perturbation_frame": 10, "trigger_delay_frames": 4, "reanchor_delay_frames": 4}]
+    assert sim.evaluations == 4 + 2 + 4 + 2
+    delays = perturbation_delays(sim, [11], 30)
+    assert delays == [{"perturbation_frame": 11, "trigger_delay_frames": 3, "reanchor_delay_frames": 3}]
     # A perturbation nobody reacts to before the next one is a miss.
     missed = perturbation_delays(SimulatedEpisode(anchors=[0], triggers=[]), [3, 9], 20)
     assert [m["trigger_delay_frames"] for m in missed] == [None, None]
