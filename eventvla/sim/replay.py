@@ -352,6 +352,9 @@ def replay(cfg: ReplayConfig) -> dict[str, Any]:
         raise ValueError(f"config key 'trials': {cfg.trials}, expected >= 1")
     jobs = [TrialJob(cfg.method, cfg.setting, i) for i in range(cfg.trials)]
     records = run_jobs(cfg, jobs, workers=1)
-    summary = {"method": cfg.method, "setting": cfg.setting, **success_summary(records)}
+    per_trial = [{"trial": r["trial"], "seed": r["seed"], "stages": r["stages"], "steps": r["steps"],
+                  "inferences": r["accounting"]["inferences"], "events": r["accounting"]["causes"].get("event", 0),
+                  "perturbations": len(r["perturbations"])} for r in records]
+    summary = {"method": cfg.method, "setting": cfg.setting, **success_summary(records), "per_trial": per_trial}
     write_summary(cfg, Path(cfg.output_dir), summary)
     return summary
