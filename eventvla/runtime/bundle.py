@@ -5,9 +5,9 @@ Layout (``eventvla export``; written atomically, ``_SUCCESS`` last)::
 
     bundle/
       estimator.pt     torch.jit: forward(anchor_features, current_images) -> (B,) score;
-                       methods encode(images) -> features, score_images(anchor_images, current_images)
-      vision.pt        torch.jit: images (B, n_cams, 3, h, w) float [0, 1] -> (B, n_cams, tokens, width)
-      decoder.pt       torch.jit: decoder(z_anchor, z_now) -> (B,) score
+                       encode(images (B, n_cams, 3, h, w) float [0, 1]) -> (B, n_cams, tokens, width);
+                       score_images(anchor_images, current_images) -> (B,) score
+      decoder.pt       torch.jit: decoder(z_anchor, z_now) -> (B,) score (features computed elsewhere)
       bundle.json      format, format_version, estimator shapes, thresholds, scheduler, provenance,
                        files_sha256 (the same JSON, without files_sha256, is in every .pt's _extra_files)
       thresholds.json  copy of the calibration output
@@ -45,7 +45,9 @@ FORMAT = "eventvla.bundle"
 FORMAT_VERSION = 1
 BUNDLE_JSON = "bundle.json"
 THRESHOLDS_JSON = "thresholds.json"
-PARTS = {"estimator": "estimator.pt", "vision": "vision.pt", "decoder": "decoder.pt"}
+# The vision encoder lives only inside estimator.pt (its encode()): a separate vision.pt would store
+# the full-size SigLIP's 1.6 GB twice.
+PARTS = {"estimator": "estimator.pt", "decoder": "decoder.pt"}
 
 
 class BundleError(ValueError):
@@ -215,8 +217,8 @@ def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Mod
     cams, (c, h, w), res = list(inputs["cameras"]), inputs["image_shape"], inputs["resolution"]
     if c != 3:
         raise BundleError(f"estimator_inputs.image_shape = {inputs['image_shape']}: expected [3, h, w]")
-    vision, decoder_s, estimator = script_estimator(vision_encoder, decoder, len(cams), (h, w), tuple(res),
-                                                    device, dtype)
+    _, decoder_s, estimator = script_estimator(vision_encoder, decoder, len(cams), (h, w), tuple(res),
+                                               device, dtype)
     gen = torch.Generator().manual_seed(seed)
     anchor = torch.rand(verify_batch, len(cams), 3, h, w, generator=gen).to(device)
     current = torch.rand(verify_batch, len(cams), 3, h, w, generator=gen).to(device)
@@ -243,7 +245,7 @@ def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Mod
     }
     extra = {BUNDLE_JSON: json.dumps(doc, indent=2, sort_keys=True, default=str)}
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
-        for part, module in (("estimator", estimator), ("vision", vision), ("decoder", decoder_s)):
+        for part, module in (("estimator", estimator), ("decoder", decoder_s)):
             torch.jit.save(module, str(tmp / PARTS[part]), _extra_files=extra)
         atomic_write_json(tmp / THRESHOLDS_JSON, thresholds_doc)
         if config_yaml is not None:
