@@ -234,7 +234,10 @@ def tables(cells: dict[str, dict[str, dict]], methods: list[str]) -> dict[str, t
     t1 = [s for s in ("static_obstacle", "dynamic_obstacle") if any(s in cells[m] for m in methods)]
     header = ["Method"] + [f"{s.split('_')[0].capitalize()} {STAGE_LABELS[st]} (%)" for s in t1 for st in STAGES]
     rows = [[METHOD_LABELS[m]] + [_pct(cells[m].get(s), st) for s in t1 for st in STAGES] for m in methods]
-    out = {"table2": _table(header + ["Trials"], [r + [str(_trials(cells[m], t1))] for r, m in zip(rows, methods, strict=True)])}
+    out = {}
+    if t1:
+        out["table2"] = _table(header + ["Trials"],
+                               [r + [str(_trials(cells[m], t1))] for r, m in zip(rows, methods, strict=True)])
     if any("moving_target" in cells[m] for m in methods):
         rows = [[METHOD_LABELS[m], _pct(cells[m].get("moving_target"), "full"),
                  str(_trials(cells[m], ["moving_target"]))] for m in methods]
