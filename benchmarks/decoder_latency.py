@@ -22,20 +22,24 @@ from eventvla.events.decoder import DecoderConfig, EventDecoder
 SHAPES = {"tiny": (2, 16, 64), "pi05": (2, 256, 2048)}
 
 
-def time_ms(fn, za: torch.Tensor, zn: torch.Tensor, repeats: int, warmup: int, cuda: bool) -> np.ndarray:
+def time_ms(fns: dict, za: torch.Tensor, zn: torch.Tensor, repeats: int, warmup: int, cuda: bool) -> dict:
+    """Per-call milliseconds of each function, interleaved call by call so that load from other
+    processes on a shared machine hits every variant alike."""
+    times = {name: [] for name in fns}
     with torch.no_grad():
         for _ in range(warmup):
-            fn(za, zn)
+            for fn in fns.values():
+                fn(za, zn)
         if cuda:
             torch.cuda.synchronize()
-        times = []
         for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn(za, zn)
-            if cuda:
-                torch.cuda.synchronize()
-            times.append((time.perf_counter() - t0) * 1e3)
-    return np.asarray(times)
+            for name, fn in fns.items():
+                t0 = time.perf_counter()
+                fn(za, zn)
+                if cuda:
+                    torch.cuda.synchronize()
+                times[name].append((time.perf_counter() - t0) * 1e3)
+    return {name: np.asarray(t) for name, t in times.items()}
 
 
 def main() -> None:
@@ -67,10 +71,10 @@ def main() -> None:
         with torch.no_grad():
             assert torch.allclose(m(za, zn), scripted(za, zn), atol=1e-5)
         cuda = device == "cuda"
-        eager = time_ms(m, za, zn, args.repeats, args.warmup, cuda)
-        script = time_ms(scripted, za, zn, args.repeats, args.warmup, cuda)
+        times = time_ms({"eager": m, "scripted": scripted}, za, zn, args.repeats, args.warmup, cuda)
+        eager = times["eager"]
         name = torch.cuda.get_device_name() if cuda else f"cpu x{args.threads}"
-        for mode, t in (("eager", eager), ("scripted", script)):
+        for mode, t in times.items():
             print(f"{device:8s} {mode:9s} {np.median(t):10.3f} {np.percentile(t, 90):8.3f} "
                   f"{np.median(t) / np.median(eager):9.2f}   ({name})")
 
