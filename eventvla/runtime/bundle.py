@@ -231,7 +231,8 @@ def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Mod
         raise BundleError(f"{out_dir}: the scripted estimator differs from the Python modules by {diff:.3g} "
                           f"(> verify_atol = {verify_atol}); the export is not faithful")
     doc = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, **meta,
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        **{k: v for k, v in meta.items() if k != "estimator_inputs"},  # recorded under "estimator"
         "estimator": {
             "inputs": "forward(anchor_features, current_images); encode(images); "
                       "score_images(anchor_images, current_images)",
