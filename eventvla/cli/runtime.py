@@ -35,10 +35,11 @@ def register(app: typer.Typer) -> None:
         print_config: PrintConfig = False,
         overrides: Overrides = None,
     ) -> None:
-        """Export the deployment bundle: estimator.pt, vision.pt, decoder.pt (TorchScript), bundle.json.
+        """Export the deployment bundle: estimator.pt, decoder.pt (TorchScript), bundle.json.
 
         The estimator is the fine-tuned policy's own vision encoder (traced) followed by the event
-        decoder (scripted): forward(anchor_features, current_images) -> score. bundle.json (also
+        decoder (scripted): forward(anchor_features, current_images) -> score, encode(images),
+        score_images(anchor_images, current_images); it loads with torch.jit.load alone. bundle.json (also
         embedded in each .pt as _extra_files) holds the per-task thresholds, the scheduler parameters
         (H, d, beta, rates, consecutive count; pick them with scheduler=<event|fixed_gap|sync|
         dynamicvla|rtc>) and provenance (versions, config, sha256 of the inputs). The scores are
