@@ -1,6 +1,7 @@
 """The ``eventvla`` command line: a thin Typer surface over the library.
 
-Each command group lives in a module of this package with a ``register(app)`` function; a command
+Each command group lives in a module of this package (listed in ``COMMAND_MODULES``) with a
+``register(app)`` function; a command
 composes its config with :func:`eventvla.cli.common.execute` and calls one library function.
 Heavy libraries (torch, lerobot, mujoco) are imported inside the commands, so ``--help`` is fast.
 """
@@ -8,7 +9,6 @@ Heavy libraries (torch, lerobot, mujoco) are imported inside the commands, so ``
 from __future__ import annotations
 
 import importlib
-import pkgutil
 
 import typer
 
@@ -29,9 +29,12 @@ def _root() -> None:
     """eventvla: event-triggered asynchronous inference for VLA policies."""
 
 
-for _module in sorted(m.name for m in pkgutil.iter_modules(__path__)):
-    if _module not in ("common", "__main__"):
-        importlib.import_module(f"{__name__}.{_module}").register(app)
+#: Command modules in the order of the pipeline (logs -> dataset -> policy -> events -> decoder ->
+#: bundle -> replay); each has ``register(app)``.
+COMMAND_MODULES = ("sim", "ingest", "policy", "events", "decoder", "runtime", "replay", "report", "env")
+
+for _module in COMMAND_MODULES:
+    importlib.import_module(f"{__name__}.{_module}").register(app)
 
 
 def main() -> None:
