@@ -158,6 +158,9 @@ def _construct(spec: VariantSpec, config: PI05Config, meta: bool = False) -> PI0
                     return PI05Policy(config)
             finally:
                 config.device = device
+        if str(config.device).startswith("cuda"):
+            with torch.device(config.device):  # initialise on the GPU: 4 B random weights on a CPU take minutes
+                return PI05Policy(config)
         return PI05Policy(config)
 
 

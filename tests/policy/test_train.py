@@ -22,7 +22,7 @@ def dataset(tmp_path_factory):
     from eventvla.policy.synthetic import make_synthetic_dataset
 
     torch.set_num_threads(2)
-    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "dataset", n_static=4, n_dynamic=2, frames=40)
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "dataset", n_static=4, n_dynamic=2, frames=52)
 
 
 def _metrics(run):
@@ -58,6 +58,14 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     assert meta["training"]["train_episodes"] == static[:-1]
     assert meta["training"]["heldout_episodes"] == static[-1:]
     assert set(meta["training"]["episodes_seen"]) <= set(static[:-1])
+
+    # Held-out evaluation against holding still: static held-out episode, dynamic (perturbed) anchors.
+    from eventvla.policy.evaluate import evaluate_policy
+
+    report = evaluate_policy(run, dataset, anchor_stride=2, batch_size=8)
+    assert report["static_source"] == "heldout" and report["static"]["episodes"] == 1
+    assert report["static"]["anchors"] == 2 and report["dynamic_perturbed"]["anchors"] == 4
+    assert report["static"]["policy_mse"] > 0 and report["static"]["hold_mse"] > 0
 
     # The adapter reloads in a fresh, offline process and predicts the same chunk for the same noise.
     policy = load_policy(run, expect_variant="tiny", device="cpu")
