@@ -198,3 +198,14 @@ def test_wall_clock_runs_the_same_scheduler_with_a_worker_thread():
     assert len(chunks) >= 3
     assert all(c["delay_steps"] >= 1 and c["inference_s"] >= 0.012 for c in chunks)
     assert result.summary["deadline_misses"] == sum(c["delay_steps"] > 3 for c in chunks)
+
+
+def test_sim_time_runs_are_reproducible():
+    high = set(range(30, 200, 3))
+    runs = []
+    for _ in range(2):
+        result, _, _, _ = _run("event", steps=200, high=high)
+        chunks = [{k: v for k, v in c.items() if k != "inference_s"} for c in result.records["chunks"]]
+        runs.append((chunks, result.records["ticks"], result.actions.tobytes()))
+    assert runs[0] == runs[1]
+    assert any(c["cause"] == "event" for c in runs[0][0])
