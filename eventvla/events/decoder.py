@@ -58,7 +58,7 @@ class DecoderConfig:
         with_difference: Also feed ``now - anchor`` tokens as a third segment (an explicit change
             signal; cheap, and it makes small training sets learn much faster).
         score_scale: Label units per unit of ``expm1(u)``; the loss is on ``log1p(score / scale)``.
-            0 = set by training from the training labels (their median).
+            0 = set by training from the training labels (the median positive label).
     """
 
     n_cams: int = 0

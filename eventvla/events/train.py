@@ -7,7 +7,7 @@ train / validation per (task, condition), seeded. The loss is Huber (or MSE) on
 post-perturbation pairs orders of magnitude larger), the log compresses the tail so a few large
 pairs do not dominate, it is monotone so ranks (what the P90 threshold and AUROC use) are kept,
 and Huber bounds what mislabelled outliers can pull. ``score_scale`` defaults to the median
-training label, so typical static scores sit in the linear part of log1p.
+positive training label, so typical static scores sit where log1p turns from linear to log.
 
 Outputs (``output_dir``): ``decoder.safetensors`` + ``decoder.json`` (load with
 :func:`~eventvla.events.decoder.load_decoder`), ``metrics.jsonl`` (one line per evaluation),
@@ -340,7 +340,8 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
     if len(train_scores) == 0:
         raise DecoderError(f"{cfg.events_dir}: the training episodes have no pairs")
     n_cams, tokens, width = store.feature_shape
-    scale = cfg.decoder.score_scale or float(max(np.median(train_scores), 1e-8))
+    positive = train_scores[train_scores > 0]  # exact zeros (a perfect prefix) would make the scale vanish
+    scale = cfg.decoder.score_scale or (float(np.median(positive)) if len(positive) else 1.0)
     dcfg = dataclasses.replace(cfg.decoder, n_cams=n_cams, tokens=tokens, width=width, score_scale=scale)
     try:
         dcfg.validate()
