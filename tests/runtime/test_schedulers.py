@@ -201,7 +201,7 @@ def test_wall_clock_runs_the_same_scheduler_with_a_worker_thread():
 
 
 def test_sim_time_runs_are_reproducible():
-    high = set(range(30, 200, 3))
+    high = set(range(30, 60)) | set(range(120, 140))
     runs = []
     for _ in range(2):
         result, _, _, _ = _run("event", steps=200, high=high)
