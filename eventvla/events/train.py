@@ -327,8 +327,12 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
     out = Path(cfg.output_dir)
     _prepare_output(out, cfg)
     if is_done(out):
+        done = json.loads((out / "metrics.json").read_text())
+        if done.get("step") != cfg.steps:
+            raise DecoderError(f"{out}: finished at step {done.get('step')}, this run asks for steps={cfg.steps}; "
+                               "pass overwrite=true to train again")
         log.info("%s: already complete, skipping", out)
-        return json.loads((out / "metrics.json").read_text())
+        return done
     torch.set_num_threads(cfg.threads)
     store = EventStore(cfg.events_dir)
     fps = float(store.manifest.get("fps", cfg.fps))

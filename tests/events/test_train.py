@@ -97,8 +97,10 @@ def test_trains_on_shards_learns_and_writes_artifacts(events, tmp_path):
     positives = event_pair_mask(val, store.episodes, fx.REACT)
     assert auroc(pred[positives], pred[val["condition"] == "static"]) == pytest.approx(
         metrics["auroc_event_vs_static"])
-    # Finished with the same config: skipped, same metrics.
+    # Finished with the same config: skipped, same metrics; asking for more steps needs overwrite.
     assert train_decoder(cfg) == metrics
+    with pytest.raises(DecoderError, match="finished at step 40"):
+        train_decoder(_cfg(events, out, steps=80))
 
 
 def test_interrupted_run_resumes_to_the_same_weights(events, tmp_path):
