@@ -1,10 +1,6 @@
-# eventvla build-events: Algorithm 1 event pairs (schema: eventvla/events/build.py BuildEventsConfig).
-# The paper's settings: d = 5 (H comes from the checkpoint, 50); static and dynamic episodes.
+# eventvla build-events: Algorithm 1 event pairs. Every field and default lives in the schema
+# (eventvla/events/build.py: BuildEventsConfig; the paper's d = 5, H from the checkpoint = 50);
+# see them with `eventvla build-events --print-config`. Presets go here as differences only.
 defaults:
   - _schema
   - _self_
-
-output_dir: events
-delay_steps: 5
-batch_size: 16
-conditions: [static, dynamic]
