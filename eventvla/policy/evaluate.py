@@ -27,8 +27,9 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
     """Chunk MSE of the policy and of holding still, per condition.
 
     Args:
-        static_episodes: Static episodes to score; default: the checkpoint's held-out static episodes,
-            else (flagged ``static_source='train'``) its training episodes.
+        static_episodes: Static episodes to score; default: the checkpoint's held-out static episodes
+            when it was trained on this dataset, else its training episodes (``static_source='train'``),
+            else every static episode (``'all_static'``: a checkpoint trained on another dataset).
 
     Returns:
         ``{"static": {...}, "dynamic": {...}, "dynamic_perturbed": {...}, "dynamic_unperturbed": {...},
@@ -42,6 +43,8 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
     policy = load_policy(checkpoint, device=device)
     infos = {e.episode_index: e for e in read_episode_infos(dataset_root)}
     training = policy.metadata.get("training", {})
+    if training.get("dataset_root") != str(Path(dataset_root).resolve()):
+        training = {}  # trained on another dataset (e.g. a base corpus): its episode lists do not apply
     source = "given"
     if static_episodes is None:
         static_episodes, source = list(training.get("heldout_episodes") or []), "heldout"

@@ -188,7 +188,7 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.resume and last is not None:
         step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler)
         _truncate_metrics(out / METRICS, step)
-    run_info = {"train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
+    run_info = {"dataset_root": str(Path(cfg.dataset_root).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
                 "trainable_parameters": sum(p.numel() for p in params),
                 "total_parameters": handle.num_parameters(), "resumed_from_step": step}
     if accelerator.is_main_process:
