@@ -43,12 +43,27 @@ def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple
     return chosen
 
 
-def split_heldout(episodes: list[int], n_heldout: int) -> tuple[list[int], list[int]]:
-    """(train, held-out): the last ``n_heldout`` episodes by index are held out."""
+def split_heldout(episodes: list[int], n_heldout: int, tasks: dict[int, str] | None = None) -> tuple[list[int], list[int]]:
+    """(train, held-out): ``n_heldout`` episodes held out, the last ones by index of each task in turn
+    (so every task is represented when ``tasks`` maps episode -> task)."""
     if n_heldout >= len(episodes):
         raise ValueError(f"heldout_episodes={n_heldout} leaves none of {len(episodes)} episodes to train on")
-    cut = len(episodes) - n_heldout
-    return episodes[:cut], episodes[cut:]
+    order = balanced_order(sorted(episodes, reverse=True), tasks)
+    heldout = sorted(order[:n_heldout])
+    return [e for e in episodes if e not in set(heldout)], heldout
+
+
+def balanced_order(episodes: list[int], tasks: dict[int, str] | None) -> list[int]:
+    """``episodes`` interleaved task by task (round robin, each task's order kept)."""
+    if not tasks:
+        return list(episodes)
+    groups: dict[str, list[int]] = {}
+    for e in episodes:
+        groups.setdefault(tasks.get(e, ""), []).append(e)
+    out, lists = [], [groups[k] for k in sorted(groups)]
+    for i in range(max(map(len, lists), default=0)):
+        out.extend(g[i] for g in lists if i < len(g))
+    return out
 
 
 def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, with_chunks: bool = True):

@@ -39,6 +39,7 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
     import torch
 
     from eventvla.policy.adapter import load_policy
+    from eventvla.policy.data import balanced_order
 
     policy = load_policy(checkpoint, device=device)
     infos = {e.episode_index: e for e in read_episode_infos(dataset_root)}
@@ -52,8 +53,11 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
             static_episodes, source = list(training.get("train_episodes") or []), "train"
         if not static_episodes:
             static_episodes, source = [i for i, e in infos.items() if e.condition == "static"], "all_static"
+    tasks = {i: e.task for i, e in infos.items()}
     dynamic = [i for i, e in sorted(infos.items()) if e.condition == "dynamic"]
-    chosen = {"static": sorted(static_episodes)[:max_episodes], "dynamic": dynamic[:max_episodes]}
+    # Balanced over tasks when capped, so that both conditions cover the same tasks.
+    chosen = {"static": sorted(balanced_order(sorted(static_episodes), tasks)[:max_episodes]),
+              "dynamic": sorted(balanced_order(dynamic, tasks)[:max_episodes])}
     rows: dict[str, list] = {k: [] for k in ("static", "dynamic_perturbed", "dynamic_unperturbed")}
     for condition, episodes in chosen.items():
         if not episodes:

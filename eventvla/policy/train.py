@@ -118,6 +118,7 @@ def train(cfg: TrainConfig) -> Path:
 
     from eventvla.cli.common import UserError
     from eventvla.config import save_resolved
+    from eventvla.episodes import read_episode_infos
     from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
     from eventvla.policy import adapter
     from eventvla.policy.data import (
@@ -147,7 +148,8 @@ def train(cfg: TrainConfig) -> Path:
 
     try:
         selected = select_episodes(cfg.dataset_root, cfg.episodes)
-        train_eps, heldout = split_heldout(selected, cfg.heldout_episodes)
+        tasks = {e.episode_index: e.task for e in read_episode_infos(cfg.dataset_root)}
+        train_eps, heldout = split_heldout(selected, cfg.heldout_episodes, tasks)
         dataset = open_dataset(cfg.dataset_root, train_eps, cfg.policy.chunk_size)
     except (FileNotFoundError, ValueError) as err:
         raise UserError(f"dataset_root={cfg.dataset_root}: {err}") from err
