@@ -83,11 +83,15 @@ def register(app: typer.Typer) -> None:
 
         def report(cfg):
             doc = run(cfg)
+            def num(v) -> str:
+                return "n/a" if v is None else f"{v:.3g}"
+
             for task, entry in doc["tasks"].items():
                 sim = doc["trigger_simulation"][task]
                 typer.echo(f"{task}: threshold {entry['threshold']:.4g} ({entry['n_static_pairs']} static pairs, "
-                           f"{entry['source']}); false triggers/min {sim['false_triggers_per_minute']}, "
-                           f"median trigger delay {sim['trigger_delay_s_median']} s")
+                           f"{entry['source']}); false triggers/min {num(sim['false_triggers_per_minute'])}, "
+                           f"detected {sim['detected']}/{sim['perturbations']} perturbations, median trigger "
+                           f"delay {num(sim['trigger_delay_s_median'])} s")
             for warning in doc["warnings"]:
                 typer.secho(f"warning: {warning}", fg="yellow", err=True)
             typer.echo(f"wrote {cfg.thresholds_path} and {cfg.output_dir}/")
