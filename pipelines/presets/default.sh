@@ -1,0 +1,11 @@
+# The embedded demo: 20 static + 40 dynamic demos per task, a 400-episode base corpus, the tiny pi05.
+# Each array holds Hydra overrides for one stage (paths are set by pipelines/embedded.sh).
+BASE_RECORD=(sim_preset=base_corpus)
+RECORD=(sim_preset=default)
+IMPORT=(use_videos=false)  # PNG frames: training decodes them far faster than AV1 video on a CPU
+TRAIN_BASE=(steps=3000)
+FINETUNE=(steps=600 save_every=200)
+EVENTS=(batch_size=32)
+DECODER=(steps=2000)
+CALIBRATE=()
+BENCHMARK=(trials=10)
