@@ -23,6 +23,7 @@ Usage:
 from __future__ import annotations
 
 import hashlib
+import weakref
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -143,11 +144,18 @@ def normalized(policy: Policy, actions) -> np.ndarray:
     return _numpy(policy.normalize_actions(torch.as_tensor(np.asarray(actions), dtype=torch.float32))).astype(np.float64)
 
 
+#: One standalone encoder per policy: ``vision_encoder()`` copies the tower (400 M parameters for pi05),
+#: so it is built once, not per episode (the labelled policy is frozen; a changed policy needs a new handle).
+_ENCODERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 class CountingEncoder:
-    """Wraps ``policy.vision_encoder()`` to count frames, under ``torch.no_grad``."""
+    """Wraps ``policy.vision_encoder()`` (built once per policy) to count frames, under ``torch.no_grad``."""
 
     def __init__(self, policy: Policy, passes: Passes):
-        self.module, self.passes = policy.vision_encoder(), passes
+        if policy not in _ENCODERS:
+            _ENCODERS[policy] = policy.vision_encoder()
+        self.module, self.passes = _ENCODERS[policy], passes
         self.device = next(self.module.parameters()).device
 
     def __call__(self, images) -> np.ndarray:
