@@ -66,8 +66,13 @@ def balanced_order(episodes: list[int], tasks: dict[int, str] | None) -> list[in
     return out
 
 
-def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, with_chunks: bool = True):
+def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, with_chunks: bool = True,
+                 in_memory: bool = True):
     """A ``LeRobotDataset`` over ``episodes`` whose items carry the H-step action chunk.
+
+    With ``in_memory`` (and PNG frames rather than video), the items come from
+    :class:`eventvla.policy.memory.InMemoryChunks`: the same items, decoded once (lerobot's per-item
+    reads dominated the CPU training step).
 
     Frames near an episode's end get chunks padded with the last action (``action_is_pad`` marks them).
     """
@@ -79,7 +84,13 @@ def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, 
     probe = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=episodes[:1] if episodes else None)
     fps = probe.meta.fps
     delta = {ACTION: [i / fps for i in range(chunk_size)]} if with_chunks else None
-    return LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=episodes, delta_timestamps=delta)
+    dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=episodes, delta_timestamps=delta)
+    has_video = any(ft["dtype"] == "video" for ft in dataset.meta.features.values())
+    if in_memory and with_chunks and not has_video:
+        from eventvla.policy.memory import InMemoryChunks
+
+        return InMemoryChunks(dataset, chunk_size)
+    return dataset
 
 
 def policy_stats(dataset, chunk_size: int, relative: bool, exclude_joints: tuple[str, ...] = ("gripper",)) -> dict:
