@@ -18,6 +18,10 @@ RUN=${2:-runs/$PRESET}
 source "pipelines/presets/$PRESET.sh"
 EV=${EVENTVLA:-.venv/bin/eventvla}
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+# glibc keeps freed memory instead of returning it (fresh page faults are slow on small VMs), and
+# torch gets one thread per core unless told otherwise (oversubscribed threads spin and crawl).
+export MALLOC_TRIM_THRESHOLD_=${MALLOC_TRIM_THRESHOLD_:-1073741824} MALLOC_MMAP_THRESHOLD_=${MALLOC_MMAP_THRESHOLD_:-1073741824}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(nproc)}
 mkdir -p "$RUN/logs"
 TIMINGS="$RUN/timings.tsv"
 
@@ -40,13 +44,13 @@ base_key=$( { $EV sim record --print-config "${BASE_RECORD[@]}" output_dir=@;
               $EV train-base --print-config "${TRAIN_BASE[@]}" dataset_root=@ output_dir=@; } | sha256sum | cut -c1-16)
 BASE=${EVENTVLA_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/eventvla}/base/$base_key
 mkdir -p "$BASE"
-stage base-record "$BASE/logs/_SUCCESS" $EV sim record "${BASE_RECORD[@]}" output_dir="$BASE/logs"
+stage base-record "$BASE/logs/record_summary.json" $EV sim record "${BASE_RECORD[@]}" output_dir="$BASE/logs"
 stage base-import "$BASE/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$BASE/logs]" output_dir="$BASE/dataset"
 stage train-base "$BASE/train/_SUCCESS" $EV train-base "${TRAIN_BASE[@]}" dataset_root="$BASE/dataset" output_dir="$BASE/train"
 ln -sfn "$BASE/train/final" "$RUN/base"
 
 # --- the method on this run's demonstrations ---------------------------------------------------
-stage record "$RUN/sim_logs/_SUCCESS" $EV sim record "${RECORD[@]}" output_dir="$RUN/sim_logs"
+stage record "$RUN/sim_logs/record_summary.json" $EV sim record "${RECORD[@]}" output_dir="$RUN/sim_logs"
 stage import "$RUN/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$RUN/sim_logs]" output_dir="$RUN/dataset"
 stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${FINETUNE[@]}" dataset_root="$RUN/dataset" \
   init_from="$RUN/base" output_dir="$RUN/finetune"
