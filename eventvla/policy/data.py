@@ -131,3 +131,71 @@ def batch_for_policy(item_batch: dict[str, Any], cameras: tuple[str, ...]) -> di
     """The keys of a collated dataset batch that the pre-processor needs."""
     keep = (*cameras, STATE, ACTION, "task")
     return {k: item_batch[k] for k in keep if k in item_batch}
+
+
+def _decode_png(data: bytes) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return np.ascontiguousarray(bgr[:, :, ::-1].transpose(2, 0, 1))  # (3, H, W) RGB uint8
+
+
+class InMemoryChunks:
+    """The items of ``open_dataset(...)`` (images, state, H-step action chunk, task), decoded once.
+
+    lerobot's per-item path (a query per item for the chunk, image decoding) was ~13x slower than the
+    tiny model's training step on 2 cores; this reads every column in bulk, keeps images as uint8 and
+    assembles chunks by index, padding past an episode's end with its last action as lerobot does.
+    Image (not video) datasets only; ``from_dataset`` returns None for video datasets.
+    """
+
+    def __init__(self, columns: dict, cameras: tuple[str, ...], chunk_size: int, tasks: list[str]):
+        import torch
+
+        self.cameras, self.chunk_size, self.tasks = cameras, chunk_size, tasks
+        self.images = {c: torch.from_numpy(columns[c]) for c in cameras}  # (N, 3, H, W) uint8
+        self.state = torch.from_numpy(columns[STATE].astype(np.float32))
+        self.action = torch.from_numpy(columns[ACTION].astype(np.float32))
+        self.episode = torch.from_numpy(columns["episode_index"].astype(np.int64))
+        self.frame = torch.from_numpy(columns["frame_index"].astype(np.int64))
+        self.task_index = columns["task_index"].astype(np.int64)
+        ends = np.zeros(len(self.episode), np.int64)  # last row of each row's episode
+        ep = columns["episode_index"]
+        bounds = np.flatnonzero(np.r_[ep[1:] != ep[:-1], True])
+        start = 0
+        for b in bounds:
+            ends[start:b + 1] = b
+            start = b + 1
+        self.ends = torch.from_numpy(ends)
+
+    @classmethod
+    def from_dataset(cls, dataset, chunk_size: int):
+        feats = dataset.meta.features
+        cameras = tuple(sorted(k for k in feats if k.startswith("observation.images.")))
+        if any(feats[c]["dtype"] != "image" for c in cameras):
+            return None
+        hf = dataset.hf_dataset
+        table = hf.data  # the Arrow table: PNG bytes decoded in bulk (lerobot's Column decodes one by one)
+        if table.num_rows != len(hf):
+            return None
+        cols = {c: np.stack([_decode_png(x["bytes"]) for x in table.column(c).to_pylist()]) for c in cameras}
+        for k in (STATE, ACTION, "episode_index", "frame_index", "task_index"):
+            cols[k] = np.asarray(hf[k])
+        tasks = dataset.meta.tasks  # DataFrame: index = task string, column task_index
+        names = [str(t) for t in tasks.sort_values("task_index").index]
+        return cls(cols, cameras, chunk_size, names)
+
+    def __len__(self) -> int:
+        return len(self.state)
+
+    def __getitem__(self, i: int) -> dict:
+        import torch
+
+        idx = torch.arange(i, i + self.chunk_size)
+        pad = idx > self.ends[i]
+        idx = torch.minimum(idx, self.ends[i])
+        item = {c: self.images[c][i].float() / 255.0 for c in self.cameras}
+        item.update({STATE: self.state[i], ACTION: self.action[idx], "action_is_pad": pad,
+                     "episode_index": self.episode[i], "frame_index": self.frame[i],
+                     "task": self.tasks[int(self.task_index[i])]})
+        return item

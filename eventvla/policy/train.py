@@ -68,6 +68,8 @@ class TrainConfig:
         save_every: Checkpoint period in steps; ``keep_checkpoints`` most recent are kept.
         resume: Continue from the last checkpoint in ``output_dir`` when there is one.
         mixed_precision: Accelerate's ``no`` | ``bf16`` | ``fp16``.
+        cache_in_memory: Decode the training episodes once into memory (image datasets; ~10x faster
+            than lerobot's per-item loading on 2 cores); video datasets always stream.
         max_steps_this_run: Stop after this many steps in this invocation, leaving a checkpoint to
             resume from (time-sliced training on a shared machine); 0 = run to ``steps``.
     """
@@ -87,6 +89,7 @@ class TrainConfig:
     resume: bool = True
     mixed_precision: str = "no"
     max_steps_this_run: int = 0
+    cache_in_memory: bool = True
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
@@ -122,6 +125,7 @@ def train(cfg: TrainConfig) -> Path:
     from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
     from eventvla.policy import adapter
     from eventvla.policy.data import (
+        InMemoryChunks,
         batch_for_policy,
         open_dataset,
         policy_stats,
@@ -154,6 +158,9 @@ def train(cfg: TrainConfig) -> Path:
     except (FileNotFoundError, ValueError) as err:
         raise UserError(f"dataset_root={cfg.dataset_root}: {err}") from err
     stats = policy_stats(dataset, cfg.policy.chunk_size, cfg.policy.use_relative_actions)
+    features = dataset.meta.features
+    if cfg.cache_in_memory:
+        dataset = InMemoryChunks.from_dataset(dataset, cfg.policy.chunk_size) or dataset
 
     device = str(accelerator.device)
     try:
@@ -165,7 +172,7 @@ def train(cfg: TrainConfig) -> Path:
             handle.set_stats(stats)
             handle.metadata["base_checkpoint"] = str(adapter.resolve_checkpoint(cfg.init_from).resolve())
         else:
-            handle = adapter.build_policy(cfg.policy, dataset.meta.features, stats, seed=cfg.seed, device=device)
+            handle = adapter.build_policy(cfg.policy, features, stats, seed=cfg.seed, device=device)
     except (adapter.PolicyCheckpointError, ValueError) as err:
         raise UserError(str(err)) from err
     if cfg.lora.enabled:
