@@ -68,8 +68,8 @@ class TrainConfig:
         save_every: Checkpoint period in steps; ``keep_checkpoints`` most recent are kept.
         resume: Continue from the last checkpoint in ``output_dir`` when there is one.
         mixed_precision: Accelerate's ``no`` | ``bf16`` | ``fp16``.
-        cache_in_memory: Decode the training episodes once into memory (image datasets; ~10x faster
-            than lerobot's per-item loading on 2 cores); video datasets always stream.
+        cache_in_memory: Serve the training items from memory (``eventvla.policy.memory``; image
+            datasets only, video datasets always stream through lerobot).
         max_steps_this_run: Stop after this many steps in this invocation, leaving a checkpoint to
             resume from (time-sliced training on a shared machine); 0 = run to ``steps``.
     """
@@ -125,7 +125,6 @@ def train(cfg: TrainConfig) -> Path:
     from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
     from eventvla.policy import adapter
     from eventvla.policy.data import (
-        InMemoryChunks,
         batch_for_policy,
         open_dataset,
         policy_stats,
@@ -154,13 +153,11 @@ def train(cfg: TrainConfig) -> Path:
         selected = select_episodes(cfg.dataset_root, cfg.episodes)
         tasks = {e.episode_index: e.task for e in read_episode_infos(cfg.dataset_root)}
         train_eps, heldout = split_heldout(selected, cfg.heldout_episodes, tasks)
-        dataset = open_dataset(cfg.dataset_root, train_eps, cfg.policy.chunk_size)
+        dataset = open_dataset(cfg.dataset_root, train_eps, cfg.policy.chunk_size, in_memory=cfg.cache_in_memory)
     except (FileNotFoundError, ValueError) as err:
         raise UserError(f"dataset_root={cfg.dataset_root}: {err}") from err
     stats = policy_stats(dataset, cfg.policy.chunk_size, cfg.policy.use_relative_actions)
     features = dataset.meta.features
-    if cfg.cache_in_memory:
-        dataset = InMemoryChunks.from_dataset(dataset, cfg.policy.chunk_size) or dataset
 
     device = str(accelerator.device)
     try:

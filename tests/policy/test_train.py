@@ -123,17 +123,3 @@ def test_pi05_variant_builds_on_meta_with_lora():
     assert 3.5e9 < total < 4.5e9
     assert 1e6 < trainable < 0.02 * total
     assert handle.feature_shape == (2, 256, 2048)
-
-
-def test_in_memory_chunks_equal_lerobot_items(dataset):
-    from eventvla.policy.data import InMemoryChunks, open_dataset, select_episodes
-
-    ds = open_dataset(dataset, select_episodes(dataset, "static"), chunk_size=50)
-    cached = InMemoryChunks.from_dataset(ds, 50)
-    assert cached is not None and len(cached) == len(ds)
-    for i in (0, 3, 51, len(ds) - 1):  # chunk inside an episode, padded at its end, last frame
-        a, b = ds[i], cached[i]
-        for key in ("observation.images.front", "observation.images.wrist", "observation.state", "action",
-                    "action_is_pad", "episode_index", "frame_index"):
-            assert torch.equal(torch.as_tensor(a[key]), torch.as_tensor(b[key])), (i, key)
-        assert a["task"] == b["task"]
