@@ -1,0 +1,41 @@
+"""The smoke preset of the embedded pipeline, end to end through the real CLI, then its rerun."""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+STAGES = ("base-record", "base-import", "train-base", "record", "import", "finetune", "build-events",
+          "train-decoder", "calibrate", "export", "benchmark")
+
+
+@pytest.mark.slow
+def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_path):
+    run = tmp_path / "run"
+    env = {**os.environ, "EVENTVLA_CACHE": str(tmp_path / "cache"), "EVENTVLA": str(REPO / ".venv/bin/eventvla")}
+    first = subprocess.run([REPO / "pipelines/embedded.sh", "smoke", run], capture_output=True, text=True,
+                           env=env, timeout=1500)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    timed = [line.split("\t")[0] for line in (run / "timings.tsv").read_text().splitlines()]
+    assert timed == list(STAGES)
+    for marker in ("dataset/_SUCCESS", "finetune/_SUCCESS", "events/_SUCCESS", "decoder/_SUCCESS",
+                   "calibration/_SUCCESS", "bundle/_SUCCESS", "benchmark/_SUCCESS", "thresholds.json"):
+        assert (run / marker).exists(), marker
+    report = (run / "report.md").read_text()
+    for section in ("Stage wall times", "Import", "Event decoder", "Thresholds", "Closed-loop benchmark"):
+        assert section in report
+    assert "| train-decoder |" in report
+    results = json.loads((run / "benchmark" / "results.json").read_text())
+    assert set(results["cells"]) == {"sync", "gap5", "event"}
+    thresholds = json.loads((run / "thresholds.json").read_text())
+    assert set(thresholds["tasks"]) == {"pick_place", "moving_target"}
+
+    again = subprocess.run([REPO / "pipelines/embedded.sh", "smoke", run], capture_output=True, text=True,
+                           env=env, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    for stage in STAGES:
+        assert f"[{stage}] done already" in again.stdout
+    assert (run / "timings.tsv").read_text().count("\n") == len(STAGES)  # nothing ran twice
