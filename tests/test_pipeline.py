@@ -1,18 +1,16 @@
-"""The smoke preset of the embedded pipeline, end to end through the real CLI, then its rerun."""
+"""The smoke preset of the embedded pipeline (about 2 minutes on 2 cores), end to end through the real
+CLI, then its rerun, which must skip every stage."""
 
 import json
 import os
 import subprocess
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("base-record", "base-import", "train-base", "record", "import", "finetune", "build-events",
           "train-decoder", "calibrate", "export", "benchmark")
 
 
-@pytest.mark.slow
 def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_path):
     run = tmp_path / "run"
     env = {**os.environ, "EVENTVLA_CACHE": str(tmp_path / "cache"), "EVENTVLA": str(REPO / ".venv/bin/eventvla")}
