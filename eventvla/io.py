@@ -19,23 +19,38 @@ from typing import Any
 DONE_MARKER = "_SUCCESS"
 
 
-def _tmp_sibling(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+def temp_sibling(path: Path | str, keep_suffix: bool = False) -> Path:
+    """A hidden, unique name beside ``path`` (``.name.tmp-<pid>-<hex>``), ending in ``path``'s suffix
+    if ``keep_suffix`` (for writers that pick the format from the extension)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+                          + (path.suffix if keep_suffix else ""))
+
+
+_tmp_sibling = temp_sibling
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path | str, keep_suffix: bool = False) -> Iterator[Path]:
+    """Yields a temporary sibling of ``path`` to write; it replaces ``path`` only when the block
+    succeeds and is removed otherwise, so a reader never sees a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_sibling(path, keep_suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
     """Writes ``data`` to ``path`` through a temporary sibling and a rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
     return path
 
 

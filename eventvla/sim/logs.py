@@ -14,11 +14,12 @@ Usage:
 from __future__ import annotations
 
 import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from eventvla.io import atomic_path
 
 #: Log times are the sim clock counted from this fixed epoch (2024-01-01T00:00:00Z).
 EPOCH_NS = 1_704_067_200 * 10**9
@@ -56,10 +57,6 @@ class Message:
     text: str = ""
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-
-
 def _split(ns: int) -> tuple[int, int]:
     return ns // 10**9, ns % 10**9
 
@@ -83,25 +80,20 @@ def write_mcap(path: Path | str, messages: list[Message], metadata: dict[str, di
 
     path = Path(path)
     store = get_typestore(Stores.ROS2_HUMBLE)
-    tmp = _tmp(path)
-    try:
-        with open(tmp, "wb") as f:
-            writer = Writer(f)
-            schemas = {t: writer.register_msgdef(t, store.generate_msgdef(t, ros_version=2)[0])
-                       for t in sorted(set(TOPICS.values()))}
-            for name, record in metadata.items():
-                writer.add_metadata(name, {k: str(v) for k, v in record.items()})
-            seq: dict[str, int] = {}
-            for msg in sorted(messages, key=lambda m: m.log_ns):
-                seq[msg.topic] = seq.get(msg.topic, -1) + 1
-                writer.write_message(msg.topic, schemas[TOPICS[msg.topic]], _ros2_dict(msg),
-                                     log_time=msg.log_ns, publish_time=msg.log_ns, sequence=seq[msg.topic])
-            writer.finish()
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        writer = Writer(f)
+        schemas = {t: writer.register_msgdef(t, store.generate_msgdef(t, ros_version=2)[0])
+                   for t in sorted(set(TOPICS.values()))}
+        for name, record in metadata.items():
+            writer.add_metadata(name, {k: str(v) for k, v in record.items()})
+        seq: dict[str, int] = {}
+        for msg in sorted(messages, key=lambda m: m.log_ns):
+            seq[msg.topic] = seq.get(msg.topic, -1) + 1
+            writer.write_message(msg.topic, schemas[TOPICS[msg.topic]], _ros2_dict(msg),
+                                 log_time=msg.log_ns, publish_time=msg.log_ns, sequence=seq[msg.topic])
+        writer.finish()
+        f.flush()
+        os.fsync(f.fileno())
     return path
 
 
@@ -113,33 +105,28 @@ def write_bag(path: Path | str, messages: list[Message]) -> Path:
     path = Path(path)
     store = get_typestore(Stores.ROS1_NOETIC)
     types = store.types
-    tmp = _tmp(path)
-    try:
-        with Writer(tmp) as writer:
-            conns = {topic: writer.add_connection(topic, kind, typestore=store, callerid="/eventvla_sim")
-                     for topic, kind in TOPICS.items()}
-            seq: dict[str, int] = {}
-            for msg in sorted(messages, key=lambda m: m.log_ns):
-                kind = TOPICS[msg.topic]
-                seq[msg.topic] = seq.get(msg.topic, -1) + 1
-                if kind == STRING:
-                    obj = types[STRING](data=msg.text)
+    with atomic_path(path) as tmp, Writer(tmp) as writer:
+        conns = {topic: writer.add_connection(topic, kind, typestore=store, callerid="/eventvla_sim")
+                 for topic, kind in TOPICS.items()}
+        seq: dict[str, int] = {}
+        for msg in sorted(messages, key=lambda m: m.log_ns):
+            kind = TOPICS[msg.topic]
+            seq[msg.topic] = seq.get(msg.topic, -1) + 1
+            if kind == STRING:
+                obj = types[STRING](data=msg.text)
+            else:
+                sec, nsec = _split(msg.stamp_ns)
+                header = types["std_msgs/msg/Header"](
+                    seq=seq[msg.topic], stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                    frame_id=msg.frame_id)
+                if kind == IMAGE:
+                    obj = types[IMAGE](header=header, format="jpeg", data=np.frombuffer(msg.data, np.uint8))
                 else:
-                    sec, nsec = _split(msg.stamp_ns)
-                    header = types["std_msgs/msg/Header"](
-                        seq=seq[msg.topic], stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
-                        frame_id=msg.frame_id)
-                    if kind == IMAGE:
-                        obj = types[IMAGE](header=header, format="jpeg", data=np.frombuffer(msg.data, np.uint8))
-                    else:
-                        obj = types[JOINTS](header=header, name=list(msg.names),
-                                            position=np.asarray(msg.position, np.float64),
-                                            velocity=np.asarray(msg.velocity, np.float64),
-                                            effort=np.zeros(0, np.float64))
-                writer.write(conns[msg.topic], msg.log_ns, store.serialize_ros1(obj, kind))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+                    obj = types[JOINTS](header=header, name=list(msg.names),
+                                        position=np.asarray(msg.position, np.float64),
+                                        velocity=np.asarray(msg.velocity, np.float64),
+                                        effort=np.zeros(0, np.float64))
+            writer.write(conns[msg.topic], msg.log_ns, store.serialize_ros1(obj, kind))
     return path
 
 

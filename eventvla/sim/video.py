@@ -11,12 +11,12 @@ Usage:
 from __future__ import annotations
 
 import os
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from eventvla.io import atomic_path
 from eventvla.sim.record import _choices
 from eventvla.sim.scene import CONDITIONS, CONTROL_HZ, LAYOUTS, TASKS
 
@@ -77,19 +77,14 @@ def write_mp4(path: Path | str, frames: list[np.ndarray], fps: int = CONTROL_HZ,
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}.mp4")
     h, w = (frames[0].shape[0] // 2) * 2, (frames[0].shape[1] // 2) * 2
-    try:
-        with av.open(str(tmp), "w") as container:
-            stream = container.add_stream("libx264", rate=fps)
-            stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-            stream.options = {"crf": str(crf)}
-            for frame in frames:
-                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame[:h, :w]), format="rgb24")))
-            container.mux(stream.encode(None))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(path, keep_suffix=True) as tmp, av.open(str(tmp), "w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
+        stream.options = {"crf": str(crf)}
+        for frame in frames:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame[:h, :w]), format="rgb24")))
+        container.mux(stream.encode(None))
     return path
 
 
