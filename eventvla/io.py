@@ -27,8 +27,6 @@ def temp_sibling(path: Path | str, keep_suffix: bool = False) -> Path:
                           + (path.suffix if keep_suffix else ""))
 
 
-_tmp_sibling = temp_sibling
-
 
 @contextlib.contextmanager
 def atomic_path(path: Path | str, keep_suffix: bool = False) -> Iterator[Path]:
@@ -73,12 +71,12 @@ def atomic_dir(path: Path | str, overwrite: bool = False) -> Iterator[Path]:
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} already exists (pass overwrite to replace it)")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(path)
+    tmp = temp_sibling(path)
     tmp.mkdir()
     try:
         yield tmp
         if path.exists():
-            old = _tmp_sibling(path)
+            old = temp_sibling(path)
             os.replace(path, old)
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)

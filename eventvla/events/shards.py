@@ -23,7 +23,6 @@ import contextlib
 import json
 import os
 import re
-import uuid
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from eventvla.io import DONE_MARKER, atomic_write_json, is_done, mark_done
+from eventvla.io import DONE_MARKER, atomic_path, atomic_write_json, is_done, mark_done, temp_sibling
 
 FORMAT = "eventvla.events/1"
 MANIFEST = "manifest.json"
@@ -192,7 +191,7 @@ class ShardWriter:
         table = pa.concat_tables(self._buffer).combine_chunks()
         self._buffer, self._buffered_bytes = [], 0
         if self._writer is None:
-            self._tmp = self.directory / f".{self.name(self.seq)}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+            self._tmp = temp_sibling(self.directory / self.name(self.seq))
             self._writer = pq.ParquetWriter(self._tmp, self.schema, compression=self.layout.compression,
                                             compression_level=self.layout.compression_level)
         self._writer.write_table(table, row_group_size=max(1, table.num_rows))
@@ -352,8 +351,8 @@ def aggregate(out_dir: Path | str, world_size: int, run_info: dict[str, Any]) ->
             for ep in marker["episodes"]:
                 (skipped if ep.get("skipped") else episodes).append(ep)
     episodes.sort(key=lambda e: e["episode_index"])
-    pq.write_table(episodes_table(episodes), _tmp_path(out_dir / EPISODES_FILE), compression="zstd")
-    os.replace(_tmp_path(out_dir / EPISODES_FILE), out_dir / EPISODES_FILE)
+    with atomic_path(out_dir / EPISODES_FILE) as tmp:
+        pq.write_table(episodes_table(episodes), tmp, compression="zstd")
     for t in TABLES:
         shards[t].sort(key=lambda s: s["path"])
     manifest = {
@@ -369,8 +368,6 @@ def aggregate(out_dir: Path | str, world_size: int, run_info: dict[str, Any]) ->
     return manifest
 
 
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
 def shard_paths(events_dir: Path | str, table: str) -> list[str]:
