@@ -147,6 +147,6 @@ def build_report(cfg: ReportConfig) -> Path:
 
     parts.append("## Closed-loop benchmark (simulated time)\n\n")
     parts.append(_markdown_tables(run / "benchmark") + _figures(run / "benchmark", out.parent))
-    videos = sorted((run / "benchmark").rglob("*.mp4")) if (run / "benchmark").is_dir() else []
+    videos = [v for d in ("replay", "benchmark") if (run / d).is_dir() for v in sorted((run / d).rglob("*.mp4"))]
     parts.append("".join(f"- rollout video: [{v.name}]({_rel(v, out.parent)})\n" for v in videos[:6]) or "")
     return atomic_write_text(out, "\n".join(parts))

@@ -62,6 +62,8 @@ class BenchmarkConfig:
         workers: Worker processes (1: in this process).
         device: Policy device.
         threads: torch CPU threads per worker.
+        render_size: Size the world renders at before the recorder's JPEG and the importer's resize
+            (see ``ReplayConfig.render_size``); 0 = render at the bundle's size.
         video: Optional mp4s (the first ``video.trials`` trials of each cell).
         horizon_setting: Setting of the execution-horizon plot (one trial per method).
         horizon_trial: Trial of the execution-horizon plot.
@@ -81,6 +83,7 @@ class BenchmarkConfig:
     workers: int = 2
     device: str = "cpu"
     threads: int = 1
+    render_size: int = 128
     video: VideoOptions = field(default_factory=VideoOptions)
     horizon_setting: str = "dynamic_obstacle"
     horizon_trial: int = 0
@@ -109,7 +112,8 @@ def fingerprint(cfg: Any) -> str:
     """What fixes a trial besides its (method, setting, trial): the bundle's files, the policy, the seed,
     the time limit and the delay (read from bundle.json, no model load)."""
     doc = {"bundle": _bundle_meta(cfg).get("files_sha256"), "policy": str(Path(cfg.policy_dir).resolve()),
-           "seed": cfg.seed, "time_limit_s": float(cfg.time_limit_s), "delay_steps": cfg.delay_steps}
+           "seed": cfg.seed, "time_limit_s": float(cfg.time_limit_s), "delay_steps": cfg.delay_steps,
+           "render_size": cfg.render_size}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -125,8 +129,8 @@ def _check_thresholds(cfg: Any, jobs: list[TrialJob]) -> None:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(bundle: str, policy: str, device: str, threads: int) -> None:
-    _WORKER["replayer"] = Replayer(bundle, policy, device=device, threads=threads)
+def _init_worker(bundle: str, policy: str, device: str, threads: int, render_size: int) -> None:
+    _WORKER["replayer"] = Replayer(bundle, policy, device=device, threads=threads, render_size=render_size)
 
 
 def _run_one(cfg: Any, job: TrialJob, digest: str) -> Path:
@@ -175,7 +179,7 @@ def run_jobs(cfg: Any, jobs: list[TrialJob], workers: int = 1) -> list[dict]:
     _check_thresholds(cfg, jobs)
     todo = _pending(cfg, jobs, digest)
     if todo and (workers <= 1 or len(todo) == 1):
-        _init_worker(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads)
+        _init_worker(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads, cfg.render_size)
         for job in tqdm(todo, desc="trials", unit="trial"):
             _run_one(cfg, job, digest)
     elif todo:
@@ -185,7 +189,7 @@ def run_jobs(cfg: Any, jobs: list[TrialJob], workers: int = 1) -> list[dict]:
         # spawn: forked torch/MuJoCo-EGL state is not safe to share
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads)) as pool:
+                                 initargs=(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads, cfg.render_size)) as pool:
             futures = {pool.submit(_run_one, cfg, job, digest): job for job in todo}
             for fut in tqdm(as_completed(futures), total=len(futures), desc="trials", unit="trial"):
                 job = futures[fut]

@@ -129,9 +129,18 @@ def _jitter(rng: np.random.Generator, sigma_ms: float) -> int:
     return int(round(float(np.clip(rng.normal(0.0, sigma_ms), -3 * sigma_ms, 3 * sigma_ms)) * 1e6))
 
 
+def jpeg_bytes(rgb: np.ndarray, quality: int = 90) -> bytes:
+    """The camera message payload the recorder writes for an RGB uint8 image (OpenCV JPEG)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [int(cv2.IMWRITE_JPEG_QUALITY), quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
 def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     """Simulates one teleop episode and returns its messages and a summary (stages, events, time)."""
-    import cv2
 
     from eventvla.sim.teleop import ScriptedTeleop
     from eventvla.sim.world import JOINT_NAMES, WorldConfig
@@ -139,7 +148,6 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     wcfg = WorldConfig(task=job.task, condition=job.condition, image_size=cfg.image_size, seed=job.seed,
                        layout=cfg.layout, time_limit_s=cfg.time_limit_s)
     rng = np.random.default_rng([job.seed, 104729])  # stamp jitter only
-    encode = [int(cv2.IMWRITE_JPEG_QUALITY), cfg.jpeg_quality]
     info = {"instruction": "", "task": job.task, "condition": job.condition, "seed": job.seed,
             "episode": job.episode}
     msgs: list[Message] = []
@@ -159,10 +167,8 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     n_events, last_cmd = 0, None
     while True:
         for cam, img in obs.images.items():
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), encode)
-            assert ok
             msgs.append(Message(f"/camera/{cam}/compressed", ns(obs.t), ns(obs.t) + _jitter(rng, cfg.stamp_jitter_ms),
-                                frame_id=f"{cam}_camera", data=buf.tobytes()))
+                                frame_id=f"{cam}_camera", data=jpeg_bytes(img, cfg.jpeg_quality)))
         for t, pos, vel in world.joint_samples:
             msgs.append(joints("/joint_states", t, pos, vel))
         for p in world.perturbations[n_events:]:

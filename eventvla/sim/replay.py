@@ -91,6 +91,9 @@ class ReplayConfig:
             d; RTC's preset 8).
         device: Policy device (``cpu``, ``cuda``, ``auto``).
         threads: torch CPU threads per process (1 keeps results independent of the machine).
+        render_size: Size (px) the world renders at, as when the training logs were recorded; each
+            image then goes through the recorder's JPEG and the importer's decode and resize, so the
+            policy sees what it was trained on. 0 = render at the bundle's size, no JPEG.
         video: The optional mp4 per trial.
         overwrite: Recompute trials that already have a JSON (else they are skipped: resume).
     """
@@ -107,6 +110,7 @@ class ReplayConfig:
     delay_steps: int | None = None
     device: str = "cpu"
     threads: int = 1
+    render_size: int = 128
     video: VideoOptions = dataclasses.field(default_factory=VideoOptions)
     overwrite: bool = False
 
@@ -160,6 +164,38 @@ def trial_path(root: Path | str, method: str, setting: str, trial: int, ext: str
     return Path(root) / method / setting / f"trial_{trial:04d}.{ext}"
 
 
+class AsRecorded:
+    """The world seen through the recording and import pipeline: each rendered image is encoded as the
+    recorder writes it (:func:`eventvla.sim.record.jpeg_bytes`) and decoded and resized as the importer
+    reads it (:func:`eventvla.ingest.messages.decode_image`), so a policy trained on imported logs sees
+    the same kind of pixels in closed loop (rendering at the policy's size directly aliases and lacks
+    the JPEG and resampling it was trained on)."""
+
+    def __init__(self, world: Any, image_size: int, jpeg_quality: int = 90):
+        self.world, self.size_hw, self.quality = world, (int(image_size), int(image_size)), int(jpeg_quality)
+
+    def _convert(self, obs: Any) -> Any:
+        from types import SimpleNamespace
+
+        from eventvla.ingest.messages import decode_image
+        from eventvla.sim.record import jpeg_bytes
+
+        images = {cam: decode_image(SimpleNamespace(format="jpeg", data=jpeg_bytes(img, self.quality)),
+                                    "sensor_msgs/msg/CompressedImage", self.size_hw)[0]
+                  for cam, img in obs.images.items()}
+        return dataclasses.replace(obs, images=images)
+
+    def reset(self) -> Any:
+        return self._convert(self.world.reset())
+
+    def step(self, action: np.ndarray) -> Any:
+        return self._convert(self.world.step(action))
+
+    @property
+    def done(self) -> bool:
+        return self.world.done
+
+
 class Replayer:
     """A loaded bundle and policy that run closed-loop trials (load once per process).
 
@@ -170,7 +206,8 @@ class Replayer:
         threads: torch CPU threads (1: the same floating-point results on every machine).
     """
 
-    def __init__(self, bundle: Path | str, policy: Path | str, device: str = "cpu", threads: int = 1):
+    def __init__(self, bundle: Path | str, policy: Path | str, device: str = "cpu", threads: int = 1,
+                 render_size: int = 0):
         os.environ.setdefault("MUJOCO_GL", "egl")
         import torch
 
@@ -183,6 +220,7 @@ class Replayer:
         self.policy = load_policy(policy, device=device)
         self.policy_dir = Path(policy).resolve()
         self.image_size = int(self.bundle.image_shape[1])
+        self.render_size = int(render_size)
         if self.bundle.image_shape[1] != self.bundle.image_shape[2]:
             raise ValueError(f"{self.bundle.path}: the bundle's cameras are {self.bundle.image_shape[1:]} px; "
                              "the sim world renders square images")
@@ -223,15 +261,16 @@ class Replayer:
         threshold = self.bundle.threshold(task) if sched.name == "event" else None
         frames: list[np.ndarray] = []
         max_steps = int(round(time_limit_s * sched.control_hz))
-        wcfg = WorldConfig(task=task, condition=condition, image_size=self.image_size, seed=trial_seed,
-                           time_limit_s=time_limit_s)
+        wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
+                           seed=trial_seed, time_limit_s=time_limit_s)
         with World(wcfg) as world, ctl:
+            env = AsRecorded(world, self.image_size) if self.render_size else world
             if video_path is not None:
                 def on_step(_tick: int, obs: Any, _action: np.ndarray) -> None:
                     frames.append(obs.images["front"])
             else:
                 on_step = None
-            result = run_episode(world, ctl.runtime, max_steps=max_steps, on_step=on_step)
+            result = run_episode(env, ctl.runtime, max_steps=max_steps, on_step=on_step)
             stages, stage_times = world.stages(), world.stage_times()
             perturbations = [p.to_json() for p in world.perturbations]
             done, contact, sim_t = bool(world.done), bool(world.obstacle_contact), world.t

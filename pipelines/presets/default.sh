@@ -8,4 +8,4 @@ FINETUNE=(steps=600 save_every=200)
 EVENTS=(batch_size=32)
 DECODER=(steps=2000)
 CALIBRATE=()
-BENCHMARK=(trials=10)
+BENCHMARK=(trials=10 video.enabled=true video.trials=1)  # one rollout video per method and setting
