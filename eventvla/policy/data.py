@@ -101,17 +101,19 @@ def policy_stats(dataset, chunk_size: int, relative: bool, exclude_joints: tuple
     action repeats, as lerobot pads it), so episodes shorter than H count too.
     """
     from eventvla.policy.adapter import ABS_ACTION_STATS
+    from eventvla.policy.memory import arrow_table, column_array
 
-    hf = dataset.hf_dataset
-    state = np.asarray(hf[STATE], dtype=np.float64)
-    action = np.asarray(hf[ACTION], dtype=np.float64)
+    # Straight from arrow: indexing the formatted hf_dataset by column decoded every row's images too.
+    table = arrow_table(dataset.hf_dataset)
+    state = column_array(table, STATE).astype(np.float64)
+    action = column_array(table, ACTION).astype(np.float64)
     stats = {STATE: _quantile_stats(state), ABS_ACTION_STATS: _quantile_stats(action)}
     if not relative:
         stats[ACTION] = stats[ABS_ACTION_STATS]
         return stats
     names = dataset.meta.features[ACTION].get("names") or []
     mask = np.array([not any(x in str(n).lower() for x in exclude_joints) for n in names] or [True] * action.shape[1])
-    episode = np.asarray(hf["episode_index"])
+    episode = column_array(table, "episode_index")
     chunks = []
     for ep in np.unique(episode):
         rows = np.flatnonzero(episode == ep)

@@ -23,6 +23,17 @@ from tqdm import tqdm
 from eventvla.policy.data import ACTION
 
 
+def arrow_table(hf_dataset: Any) -> Any:
+    """The pyarrow table behind a LeRobotDataset's ``hf_dataset`` (its episode selection, unformatted)."""
+    return hf_dataset.data.table if hasattr(hf_dataset.data, "table") else hf_dataset.data
+
+
+def column_array(table: Any, name: str) -> np.ndarray:
+    """One non-image column as numpy, read from arrow (no per-row formatting or image decoding)."""
+    column = table.column(name).to_numpy(zero_copy_only=False)
+    return np.stack(column) if column.dtype == object else column  # fixed-size lists: state, action
+
+
 class InMemoryChunks(torch.utils.data.Dataset):
     """Items of ``dataset`` (a LeRobotDataset) with H-step action chunks, served from memory.
 
@@ -34,19 +45,15 @@ class InMemoryChunks(torch.utils.data.Dataset):
         self.meta = dataset.meta
         self.hf_dataset = dataset.hf_dataset
         self.chunk_size = chunk_size
-        table = self.hf_dataset.data.table if hasattr(self.hf_dataset.data, "table") else self.hf_dataset.data
+        table = arrow_table(self.hf_dataset)
         self.cameras = [k for k, ft in self.meta.features.items() if ft["dtype"] == "image"]
         if any(ft["dtype"] == "video" for ft in self.meta.features.values()):
             raise ValueError(f"{self.meta.root}: video features; the in-memory path reads PNG frames "
                              "(import with use_videos=false, or train from the LeRobotDataset itself)")
         self.columns: dict[str, np.ndarray] = {}
         for name in table.column_names:
-            if name in self.cameras:
-                continue
-            column = table.column(name).to_numpy(zero_copy_only=False)
-            if column.dtype == object:  # fixed-size lists (state, action, stamps)
-                column = np.stack(column)
-            self.columns[name] = column
+            if name not in self.cameras:
+                self.columns[name] = column_array(table, name)
         self.images = {cam: self._decode(table.column(cam), cam, progress) for cam in self.cameras}
         episodes = self.columns["episode_index"]
         # Row range of every row's episode (rows of one episode are contiguous and in frame order).
