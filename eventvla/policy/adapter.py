@@ -357,7 +357,8 @@ class PolicyHandle:
             batch: From :meth:`make_batch`.
             noise: (B, H, max_action_dim) from :meth:`flow_noise`; None samples fresh noise.
             inference_delay, prev_chunk_left_over, execution_horizon: RTC guidance (only on the twin
-                from :meth:`rtc`); the leftover is in model space (``actions_model`` rows not yet executed).
+                from :meth:`rtc`); the leftover is in model space *of this batch's state*
+                (:meth:`actions_to_model` of the buffered robot-unit actions).
         """
         if self._rtc_config is None and (inference_delay is not None or prev_chunk_left_over is not None):
             raise ValueError("RTC arguments given to a policy without RTC: use policy.rtc(...)")
@@ -386,6 +387,29 @@ class PolicyHandle:
         _, post, relative = self.processors()
         relative._last_state = raw_state  # lockstep: the state of *this* batch, whatever ran since
         return post(actions_model).float()
+
+    def actions_to_model(self, actions: torch.Tensor, raw_state: torch.Tensor) -> torch.Tensor:
+        """Robot-unit absolute actions (B, n, action_dim) -> the model space of a request at ``raw_state``.
+
+        The inverse of the post-processing of :meth:`predict_chunk` for a batch whose raw state is
+        ``raw_state`` (B, state_dim): lerobot's relative step (action - state, gripper excluded) and
+        normaliser, then zero padding to ``max_action_dim`` as pi05 pads its training targets. RTC's
+        leftover must be built with this from the *new* request's state: the old chunk's own
+        ``actions_model`` is relative to the state it was predicted at.
+        """
+        from lerobot.processor import NormalizerProcessorStep, TransitionKey
+
+        pre, _, relative = self.processors()
+        normalize = next(step for step in pre.steps if isinstance(step, NormalizerProcessorStep))
+        actions = torch.as_tensor(actions, dtype=torch.float32)
+        state = torch.as_tensor(raw_state, dtype=torch.float32)
+        transition = {TransitionKey.OBSERVATION: {OBS_STATE: state}, TransitionKey.ACTION: actions}
+        saved = relative._last_state
+        try:
+            model = normalize(relative(transition))[TransitionKey.ACTION]
+        finally:
+            relative._last_state = saved
+        return F.pad(model, (0, self.max_action_dim - model.shape[-1]))
 
     def normalize_actions(self, actions):
         """Robot-unit actions (..., action_dim) -> the dataset-quantile space ([-1, 1] between q01 and q99).

@@ -13,14 +13,22 @@ Usage:
     from eventvla.runtime.api import Controller
 
     policy = load_policy("runs/sim/finetune/final")
-    with Controller("runs/sim/bundle", policy, scheduler="event", task="pick_place") as ctl:
+    with Controller("runs/sim/bundle", policy, scheduler="event", task="pick_place",
+                    hold_fn=lambda obs: robot.current_command()) as ctl:
         while robot.ok():                      # 30 Hz
             robot.command(ctl.step(robot.observe()))
+
+Until the first chunk arrives (and whenever the buffer runs dry before anything was executed) the
+robot must keep executing the command it already has. ``hold_fn(observation)`` says what that is;
+without it the observation's ``setpoint`` is used (the sim world's observations carry one), and an
+observation without either is an error: holding the *measured* state is not holding the command
+(a gripper squeezing a cube measures the cube's width and would open to it).
     print(ctl.summary())
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +37,7 @@ import torch
 
 from eventvla.runtime.bundle import Bundle, load_bundle
 from eventvla.runtime.clock import Clock, make_clock
-from eventvla.runtime.loop import ChunkResult, InferenceRequest, PolicyFn, Runtime
+from eventvla.runtime.loop import ChunkResult, Estimator, InferenceRequest, PolicyFn, Runtime
 from eventvla.runtime.schedulers import SchedulerConfig, build_scheduler
 
 CAMERA_PREFIX = "observation.images."
@@ -105,7 +113,8 @@ def policy_callable(policy: Any, seed: int = 0, task: str | None = None) -> Poli
     """Wraps a ``PolicyHandle`` (``eventvla.policy.adapter``) as the runtime's ``policy_fn``.
 
     The flow noise is seeded per (seed, chunk index) for reproducible rollouts; RTC arguments are
-    passed when the request carries them (the handle must then be ``policy.rtc(...)``'s twin).
+    passed when the request carries them (the handle must then be ``policy.rtc(...)``'s twin); the
+    leftover arrives in robot units and is mapped into the model frame of the request's own state.
     """
 
     def policy_fn(request: InferenceRequest) -> ChunkResult:
@@ -114,11 +123,12 @@ def policy_callable(policy: Any, seed: int = 0, task: str | None = None) -> Poli
         kwargs = {}
         if request.inference_delay is not None:
             left = request.prev_chunk_left_over
+            if left is not None:  # robot units -> the model frame of this request's state
+                left = policy.actions_to_model(torch.as_tensor(left).unsqueeze(0), batch.raw_state)
             kwargs = {"inference_delay": request.inference_delay, "execution_horizon": request.execution_horizon,
-                      "prev_chunk_left_over": None if left is None else torch.as_tensor(left).unsqueeze(0)}
+                      "prev_chunk_left_over": left}
         out = policy.predict_chunk(batch, noise, **kwargs)
-        return ChunkResult(actions=out.actions[0].cpu().numpy(), actions_model=out.actions_model[0].cpu().numpy(),
-                           features=out.features[0:1])
+        return ChunkResult(actions=out.actions[0].cpu().numpy(), features=out.features[0:1])
 
     return policy_fn
 
@@ -135,18 +145,26 @@ class Controller:
         clock: ``wall`` (worker thread; the caller's loop sets the rate), ``sim`` (inference takes
             exactly d steps) or a Clock instance.
         seed: Flow-noise seed (PolicyHandle only).
+        hold_fn: ``hold_fn(observation) -> (action_dim,)``: the command the robot is executing, sent
+            while no chunk has arrived yet; None: the observation's ``setpoint`` (error when absent).
+        estimator: An estimator to use instead of the bundle's (``event`` only; e.g. the sim's
+            perturbation oracle, ``eventvla.sim.expert.PerturbationOracle``).
+        threshold: The event threshold to use instead of the bundle's for ``task`` (``event`` only).
         **overrides: SchedulerConfig fields to change (e.g. ``gap_steps=5``, ``delay_steps=8``).
     """
 
     def __init__(self, bundle: Bundle | str | Path, policy: Any, scheduler: str | SchedulerConfig = "event",
-                 task: str | None = None, clock: str | Clock = "wall", seed: int = 0, **overrides: Any):
+                 task: str | None = None, clock: str | Clock = "wall", seed: int = 0,
+                 hold_fn: Callable[[Any], np.ndarray] | None = None, estimator: Estimator | None = None,
+                 threshold: float | None = None, **overrides: Any):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         if isinstance(scheduler, SchedulerConfig):
             cfg = scheduler
         else:
             cfg = self.bundle.scheduler_config(name=scheduler, **overrides)
-        threshold = None
-        if cfg.name == "event":
+        if cfg.name != "event":
+            threshold = None
+        elif threshold is None:
             if task is None:
                 raise ValueError(f"scheduler 'event' needs task= (calibrated: {sorted(self.bundle.thresholds)})")
             threshold = self.bundle.threshold(task)
@@ -157,9 +175,12 @@ class Controller:
             policy = policy_callable(policy, seed=seed, task=task)
         if isinstance(clock, str):
             clock = make_clock(clock, cfg.control_hz, pace=False)
-        estimator = BundleEstimator(self.bundle) if sched.uses_estimator else None
+        if not sched.uses_estimator:
+            estimator = None
+        elif estimator is None:
+            estimator = BundleEstimator(self.bundle)
         self.scheduler_config = cfg
-        self.runtime = Runtime(sched, policy, estimator, clock)
+        self.runtime = Runtime(sched, policy, estimator, clock, hold_fn=hold_fn)
 
     def step(self, observation: Any) -> np.ndarray:
         """The action (action_dim,) float32 to send at this control tick."""

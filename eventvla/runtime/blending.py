@@ -1,8 +1,8 @@
 """Action buffer and chunk merging: the exponential blend of the method and the two baselines' rules.
 
-The runtime keeps one buffer of actions still to execute (robot units, absolute targets) and, in
-parallel, the same actions in the policy's model space (what lerobot's RTC needs as its leftover).
-When a new chunk arrives, one of two rules folds it into the buffer:
+The runtime keeps one buffer of actions still to execute (robot units, absolute targets; RTC's
+leftover is taken from it and mapped into the new request's model frame by the policy). When a new
+chunk arrives, one of two rules folds it into the buffer:
 
 * ``blend`` (the method, the fixed-gap ablations, synchronous): the N actions the old chunk still
   holds overlap the new chunk's first N actions; for N >= 2 they are blended with
@@ -67,41 +67,30 @@ def blend(old: np.ndarray, new: np.ndarray, beta: float = 1.2) -> np.ndarray:
 
 
 class ActionBuffer:
-    """The actions still to execute, in robot units and (optionally) in model space, kept aligned."""
+    """The actions still to execute (robot units, absolute targets)."""
 
     def __init__(self) -> None:
         self.actions = np.zeros((0, 0), dtype=np.float32)
-        self.model: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.actions)
 
-    def replace(self, actions: np.ndarray, model: np.ndarray | None = None) -> None:
+    def replace(self, actions: np.ndarray) -> None:
         actions = np.asarray(actions, dtype=np.float32)
         if actions.ndim != 2:
             raise ValueError(f"a chunk must be (steps, action_dim), got shape {actions.shape}")
-        if model is not None:
-            model = np.asarray(model, dtype=np.float32)
-            if len(model) != len(actions):
-                raise ValueError(f"model-space chunk has {len(model)} rows, robot chunk {len(actions)}")
-        self.actions, self.model = actions.copy(), None if model is None else model.copy()
+        self.actions = actions.copy()
 
     def pop(self) -> np.ndarray | None:
         """The next action to execute, or None when the buffer is empty (the robot must hold)."""
         if not len(self.actions):
             return None
         action, self.actions = self.actions[0], self.actions[1:]
-        if self.model is not None:
-            self.model = self.model[1:]
         return action
-
-    def leftover_model(self) -> np.ndarray | None:
-        """The model-space actions not yet executed (RTC's ``prev_chunk_left_over``)."""
-        return None if self.model is None else self.model.copy()
 
 
 def merge_chunk(buffer: ActionBuffer, actions: np.ndarray, rule: MergeRule, *, beta: float = 1.2,
-                elapsed_steps: int = 0, model: np.ndarray | None = None) -> int:
+                elapsed_steps: int = 0) -> int:
     """Folds a newly arrived chunk into ``buffer`` in place.
 
     Args:
@@ -110,7 +99,6 @@ def merge_chunk(buffer: ActionBuffer, actions: np.ndarray, rule: MergeRule, *, b
         rule: ``blend`` or ``drop_elapsed`` (see the module docstring).
         beta: Blend decay.
         elapsed_steps: Control steps since the inference started (``drop_elapsed`` drops that many).
-        model: The new chunk in model space (H, max_action_dim), kept aligned with ``actions``.
 
     Returns:
         The overlap N that was blended (0 for ``drop_elapsed``).
@@ -119,7 +107,7 @@ def merge_chunk(buffer: ActionBuffer, actions: np.ndarray, rule: MergeRule, *, b
     if rule == "drop_elapsed":
         if elapsed_steps >= len(actions):
             raise ValueError(f"inference took {elapsed_steps} steps, more than the chunk's {len(actions)}")
-        buffer.replace(actions[elapsed_steps:], None if model is None else model[elapsed_steps:])
+        buffer.replace(actions[elapsed_steps:])
         return 0
     if rule != "blend":
         raise ValueError(f"unknown merge rule {rule!r}; expected one of {MERGE_RULES}")
@@ -128,5 +116,5 @@ def merge_chunk(buffer: ActionBuffer, actions: np.ndarray, rule: MergeRule, *, b
     if n >= 2:
         merged[:n] = blend(buffer.actions[:n], actions[:n], beta).astype(np.float32)
     # n == 1: the new action replaces the old one (the formula is defined for N >= 2 only)
-    buffer.replace(merged, model)
+    buffer.replace(merged)
     return n

@@ -8,7 +8,10 @@ Each ``Runtime.step(observation)`` is one control tick, in this order:
    ticks counted from the arrival, the estimator scores this observation against the anchor
    (so estimation and inference never overlap);
 3. the scheduler may start an inference from this observation (cause ``initial``/``gap``/``event``);
-4. the next buffered action is executed, or the robot holds its last target when the buffer is empty.
+4. the next buffered action is executed, or the robot holds its last target when the buffer is empty
+   (before anything was executed: the command it is already executing, ``hold_fn(observation)``,
+   by default the observation's ``setpoint``; never its measured state, which for a gripper that
+   squeezes an object is not the command that keeps it squeezed).
 
 The caller supplies the policy (``policy_fn(request) -> ChunkResult``), the estimator (an object with
 ``encode(obs)`` and ``score(anchor, obs)``, e.g. ``eventvla.runtime.api.BundleEstimator``) and, for
@@ -42,7 +45,10 @@ class InferenceRequest:
         tick: That tick.
         chunk_id: Index of this inference in the episode (seed the flow noise with it).
         inference_delay: RTC's d (None unless the scheduler is guided).
-        prev_chunk_left_over: RTC's leftover, model space (n, max_action_dim) (None unless guided).
+        prev_chunk_left_over: RTC's leftover: the buffered actions not yet executed at this tick,
+            (n, action_dim) robot units, absolute (None unless guided, or when the buffer is empty).
+            The policy maps them into its own model space relative to *this* request's state
+            (``PolicyHandle.actions_to_model``), the frame the new chunk is predicted in.
         execution_horizon: RTC's s (None unless guided).
     """
 
@@ -60,13 +66,11 @@ class ChunkResult:
 
     Attributes:
         actions: (H, action_dim) robot units, absolute targets.
-        actions_model: (H, max_action_dim) model space (needed by RTC's next leftover), or None.
         features: The vision features of the request's observation, captured in the same forward
             (the estimator's anchor), or None: then the estimator encodes the observation itself.
     """
 
     actions: np.ndarray
-    actions_model: np.ndarray | None = None
     features: Any = None
 
 
@@ -89,8 +93,9 @@ class Runtime:
         policy_fn: ``policy_fn(InferenceRequest) -> ChunkResult``.
         estimator: Needed when ``scheduler.uses_estimator``.
         clock: ``SimClock()`` (default) or ``ThreadClock``.
-        hold_fn: Action to send while the buffer is empty and nothing was executed yet; default:
-            the observation's ``state`` (a position-controlled robot holds where it is).
+        hold_fn: Action to send while the buffer is empty and nothing was executed yet: the command
+            the robot is executing. Default: the observation's ``setpoint`` (attribute or dict key);
+            an observation without one is an error (a real robot must be told what to hold).
     """
 
     def __init__(self, scheduler: ChunkScheduler, policy_fn: PolicyFn, estimator: Estimator | None = None,
@@ -99,7 +104,7 @@ class Runtime:
             raise ValueError(f"scheduler {scheduler.name!r} needs an estimator")
         self.scheduler, self.policy_fn, self.estimator = scheduler, policy_fn, estimator
         self.clock = clock if clock is not None else SimClock()
-        self.hold_fn = hold_fn or _state_of
+        self.hold_fn = hold_fn or setpoint_of
         self.reset()
 
     def reset(self) -> None:
@@ -155,7 +160,7 @@ class Runtime:
         request = InferenceRequest(observation=observation, tick=tick, chunk_id=rec.chunk_id)
         if sched.guided:
             request.inference_delay = sched.delay_steps
-            request.prev_chunk_left_over = self.buffer.leftover_model() if len(self.buffer) else None
+            request.prev_chunk_left_over = self.buffer.actions.copy() if len(self.buffer) else None
             request.execution_horizon = sched.execution_horizon
         sched.reset()  # a new anchor: the consecutive count starts again
         job = self.clock.submit(lambda: self.policy_fn(request), sched.delay_steps)
@@ -170,9 +175,8 @@ class Runtime:
             raise ValueError(f"policy returned a chunk of shape {actions.shape}; expected "
                              f"({self.scheduler.horizon}, action_dim)")
         elapsed = tick - rec.start_tick
-        model = None if result.actions_model is None else np.asarray(result.actions_model, np.float32)
         overlap = merge_chunk(self.buffer, actions, self.scheduler.merge_rule, beta=self.scheduler.beta,
-                              elapsed_steps=elapsed, model=model)
+                              elapsed_steps=elapsed)
         dropped = elapsed if self.scheduler.merge_rule == "drop_elapsed" else 0
         self.accounting.arrive(rec, tick, overlap, dropped, job.wall_s)
         if self.scheduler.uses_estimator:
@@ -185,13 +189,17 @@ class Runtime:
         self.clock.close()
 
 
-def _state_of(observation: Any) -> np.ndarray:
-    state = getattr(observation, "state", None)
-    if state is None and isinstance(observation, dict):
-        state = observation.get("state", observation.get("observation.state"))
-    if state is None:
-        raise ValueError("the robot must hold but the observation has no 'state'; pass hold_fn to Runtime")
-    return np.asarray(state, dtype=np.float32)
+def setpoint_of(observation: Any) -> np.ndarray:
+    """The command the robot is executing (``observation.setpoint`` or ``observation["setpoint"]``)."""
+    setpoint = getattr(observation, "setpoint", None)
+    if setpoint is None and isinstance(observation, dict):
+        setpoint = observation.get("setpoint")
+    if setpoint is None:
+        raise ValueError("the robot must hold before the first chunk arrives, but the observation has no "
+                         "'setpoint' (the command it is executing); pass hold_fn= to Runtime/Controller. "
+                         "Holding the measured state is not holding the command: a gripper squeezing an "
+                         "object measures its width and would open to it")
+    return np.asarray(setpoint, dtype=np.float32)
 
 
 @dataclass

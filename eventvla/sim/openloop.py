@@ -93,7 +93,9 @@ def score_episode(bundle: Any, frames: list[Any], actions: np.ndarray, threshold
         idx = np.minimum(np.arange(request.tick, request.tick + cfg.horizon), len(actions) - 1)
         return ChunkResult(actions=actions[idx])  # features None: the anchor is the bundle's encoding
 
-    runtime = Runtime(build_scheduler(cfg, threshold), recorded_chunk, BundleEstimator(bundle), SimClock(cfg.control_hz))
+    # before the first chunk the robot holds the command it was recorded executing
+    runtime = Runtime(build_scheduler(cfg, threshold), recorded_chunk, BundleEstimator(bundle), SimClock(cfg.control_hz),
+                      hold_fn=lambda frame: np.asarray(frame["action"], np.float32))
     result = run_episode(RecordedEpisode(frames), runtime, max_steps=len(frames))
     return {"scheduler": cfg, "records": result.records}
 

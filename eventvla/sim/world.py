@@ -90,6 +90,10 @@ class Observation:
         velocity: float32 (4,) time derivative of ``state``.
         t: Sim time (s).
         instruction: The task's language instruction.
+        setpoint: float32 (4,) the actuators' current target ``[x, y, z, gripper]`` in command units
+            (the last command after clipping; at reset, where the robot starts). This, not ``state``,
+            is what the robot must be told to hold: a gripper squeezing a cube commands 0 while it
+            measures the cube's width.
     """
 
     images: dict[str, np.ndarray]
@@ -97,6 +101,7 @@ class Observation:
     velocity: np.ndarray
     t: float
     instruction: str
+    setpoint: np.ndarray | None = None
 
 
 @dataclass
@@ -357,4 +362,5 @@ class World:
             for cam in CAMERAS:
                 self._renderer.update_scene(self.data, camera=cam)
                 images[cam] = self._renderer.render().copy()
-        return Observation(images, state, vel, self.t, self.instruction)
+        setpoint = np.array([*self._ctrl[:3], self._ctrl[3] / FINGER_TRAVEL], dtype=np.float32)
+        return Observation(images, state, vel, self.t, self.instruction, setpoint)

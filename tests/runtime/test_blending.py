@@ -71,15 +71,14 @@ def test_merge_blend_with_one_or_no_old_action_takes_the_new_chunk():
         np.testing.assert_array_equal(buf.actions, new)
 
 
-def test_merge_drop_elapsed_keeps_the_rest_of_the_new_chunk_and_model_space_aligned():
+def test_merge_drop_elapsed_keeps_the_rest_of_the_new_chunk():
     buf = ActionBuffer()
     buf.replace(np.zeros((30, 4), np.float32))
     new = np.arange(50, dtype=np.float32)[:, None].repeat(4, 1)
-    model = -np.arange(50, dtype=np.float32)[:, None].repeat(32, 1)
-    assert merge_chunk(buf, new, "drop_elapsed", elapsed_steps=8, model=model) == 0
+    assert merge_chunk(buf, new, "drop_elapsed", elapsed_steps=8) == 0
     assert buf.actions[0, 0] == 8 and len(buf) == 42
     buf.pop()
-    assert buf.leftover_model()[0, 0] == -9 and buf.leftover_model().shape == (41, 32)
+    assert buf.actions[0, 0] == 9 and buf.actions.shape == (41, 4)
     with pytest.raises(ValueError, match="more than the chunk"):
         merge_chunk(buf, new, "drop_elapsed", elapsed_steps=50)
     with pytest.raises(ValueError, match="merge rule"):

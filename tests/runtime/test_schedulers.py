@@ -19,7 +19,7 @@ class Obs(dict):
 
 
 class ScriptedPolicy:
-    """Chunk i holds 100 * i + k in every dimension of action k (model space: the negative)."""
+    """Chunk i holds 100 * i + k in every dimension of action k."""
 
     def __init__(self, horizon=H):
         self.horizon, self.requests = horizon, []
@@ -28,8 +28,7 @@ class ScriptedPolicy:
         self.requests.append(request)
         k = np.arange(self.horizon, dtype=np.float32)[:, None]
         actions = (100.0 * request.chunk_id + k).repeat(4, 1)
-        return ChunkResult(actions=actions, actions_model=-actions.repeat(8, 1)[:, :32],
-                           features={"tick": request.observation["tick"]})
+        return ChunkResult(actions=actions, features={"tick": request.observation["tick"]})
 
 
 class ScriptedEstimator:
@@ -54,11 +53,11 @@ class TickWorld:
 
     def reset(self):
         self.tick = 0
-        return Obs(tick=0, state=np.zeros(4, np.float32))
+        return Obs(tick=0, state=np.zeros(4, np.float32), setpoint=np.zeros(4, np.float32))
 
     def step(self, action):
         self.tick += 1
-        return Obs(tick=self.tick, state=np.asarray(action, np.float32))
+        return Obs(tick=self.tick, state=np.asarray(action, np.float32), setpoint=np.asarray(action, np.float32))
 
 
 def _run(name, steps=200, high=(), **kw):
@@ -143,14 +142,16 @@ def test_dynamicvla_infers_continuously_and_drops_the_elapsed_actions():
     assert {c["dropped"] for c in result.records["chunks"][:-1]} == {D}
 
 
-def test_rtc_passes_delay_and_model_space_leftover_and_executes_from_new_d():
+def test_rtc_passes_delay_and_the_robot_unit_leftover_and_executes_from_new_d():
     result, starts, policy, _ = _run("rtc", steps=90, delay_steps=8, gap_steps=20)
     assert [t for t, _ in starts] == [0, 28, 56, 84]
     first, second = policy.requests[0], policy.requests[1]
     assert first.prev_chunk_left_over is None and first.inference_delay == 8
     assert second.inference_delay == 8 and second.execution_horizon == 28
-    # at tick 28 chunk 0 has executed new[8:28]; the leftover is its model-space rest [28:50]
-    np.testing.assert_array_equal(second.prev_chunk_left_over[:, 0], -np.arange(28, 50))
+    # at tick 28 chunk 0 has executed new[8:28]; the leftover is its rest [28:50] in robot units
+    # (the policy maps it into the new request's model frame: PolicyHandle.actions_to_model)
+    np.testing.assert_array_equal(second.prev_chunk_left_over[:, 0], np.arange(28, 50))
+    assert second.prev_chunk_left_over.shape == (22, 4)
     np.testing.assert_allclose(result.actions[36:38, 0], [108, 109])
     assert result.summary["starved_ticks"] == 0 and result.summary["executed_per_chunk"]["max"] == 28
 
