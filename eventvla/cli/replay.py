@@ -56,8 +56,10 @@ def register(app: typer.Typer) -> None:
         the bundle's estimator at its rate, the world's perturbation protocol reacts to the robot.
         Writes trials/<method>/<setting>/trial_<i>.json (stages, accounting, actions, smoothness),
         summary.json and, with video.enabled=true, videos/...mp4 (scene camera + event-score strip).
-        Keys: method=sync|dynamicvla|rtc|gap0|gap5|gap25|gap45|event,
-        setting=static_obstacle|dynamic_obstacle|moving_target, trials=N seed=S time_limit_s=12
+        Keys: method=sync|dynamicvla|rtc|gap0|gap5|gap25|gap45|event|event_oracle,
+        setting=static_obstacle|dynamic_obstacle|moving_target|moving_target_static,
+        chunk_source=policy|expert (expert: the scripted teleoperator plans every chunk from the scene
+        at the request, isolating the scheduler from the policy), trials=N seed=S time_limit_s=12
         delay_steps=D. A rerun skips finished trials.
         """
         from eventvla.sim.replay import ReplayConfig
@@ -65,7 +67,7 @@ def register(app: typer.Typer) -> None:
 
         def report(cfg: ReplayConfig) -> None:
             s = _guarded(run)(cfg)
-            typer.echo(f"{cfg.method} / {cfg.setting}: " + ", ".join(
+            typer.echo(f"{cfg.method} / {cfg.setting} ({cfg.chunk_source} chunks): " + ", ".join(
                 f"{st} {_pct(s, st)}" for st in ("pick", "avoid", "place", "full"))
                 + f"; {s['inferences']:.1f} inferences, {s['events']:.1f} events per trial")
             typer.echo(f"summary: {Path(cfg.output_dir) / 'summary.json'}")
@@ -81,9 +83,11 @@ def register(app: typer.Typer) -> None:
         Writes table2.csv|md (Task 1 stage-wise and full-task success, static and dynamic obstacle),
         task2.csv|md (moving target), smoothness.csv|md (jerk, transition jumps, executed actions per
         chunk), results.json, figures/aggregate.png and figures/execution_horizon.png. Keys:
-        methods=[event,sync,...] settings=[...] trials=20 workers=2 seed=S time_limit_s=12. Same
-        seeds give the same tables on any machine (simulated time). Example:
+        methods=[event,event_oracle,sync,...] settings=[...] chunk_source=policy|expert trials=20
+        workers=2 seed=S time_limit_s=12. Same seeds give the same tables on any machine (simulated
+        time). Examples:
         eventvla benchmark run_dir=runs/sim methods=[event,gap5] settings=[dynamic_obstacle] trials=4
+        eventvla benchmark run_dir=runs/sim chunk_source=expert trials=10 output_dir=runs/sim/benchmark_expert
         """
         from eventvla.sim.benchmark import BenchmarkConfig
         from eventvla.sim.benchmark import benchmark as run

@@ -28,13 +28,13 @@ from pathlib import Path
 from typing import Any
 
 from eventvla.sim.replay import (
-    METHOD_LABELS,
     METHODS,
     SETTINGS,
     STAGES,
     Replayer,
     VideoOptions,
     check_names,
+    method_label,
     rounded,
     success_summary,
     trial_path,
@@ -55,6 +55,8 @@ class BenchmarkConfig:
         output_dir: Result folder (resumable).
         methods: Keys of ``eventvla.sim.replay.METHODS``.
         settings: Keys of ``eventvla.sim.replay.SETTINGS``.
+        chunk_source: ``policy`` (the fine-tuned policy) or ``expert`` (the scripted teleoperator
+            plans each chunk from the scene at the request; see ``eventvla.sim.expert``).
         trials: Trials per (method, setting) (the paper: 20); trial i uses seed ``seed + i``.
         seed: First trial seed.
         time_limit_s: Episode time limit (sim seconds).
@@ -76,6 +78,7 @@ class BenchmarkConfig:
     output_dir: str = "${run_dir}/benchmark"
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     settings: list[str] = field(default_factory=lambda: list(SETTINGS))
+    chunk_source: str = "policy"
     trials: int = 20
     seed: int = 0
     time_limit_s: float = 12.0
@@ -114,6 +117,8 @@ def fingerprint(cfg: Any) -> str:
     doc = {"bundle": _bundle_meta(cfg).get("files_sha256"), "policy": str(Path(cfg.policy_dir).resolve()),
            "seed": cfg.seed, "time_limit_s": float(cfg.time_limit_s), "delay_steps": cfg.delay_steps,
            "render_size": cfg.render_size}
+    if cfg.chunk_source != "policy":  # (absent for the policy: folders written before the key still resume)
+        doc["chunk_source"] = cfg.chunk_source
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -129,8 +134,9 @@ def _check_thresholds(cfg: Any, jobs: list[TrialJob]) -> None:
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(bundle: str, policy: str, device: str, threads: int, render_size: int) -> None:
-    _WORKER["replayer"] = Replayer(bundle, policy, device=device, threads=threads, render_size=render_size)
+def _init_worker(bundle: str, policy: str, device: str, threads: int, render_size: int, chunk_source: str) -> None:
+    _WORKER["replayer"] = Replayer(bundle, policy, device=device, threads=threads, render_size=render_size,
+                                   chunk_source=chunk_source)
 
 
 def _run_one(cfg: Any, job: TrialJob, digest: str) -> Path:
@@ -162,8 +168,8 @@ def _pending(cfg: Any, jobs: list[TrialJob], digest: str) -> list[TrialJob]:
             todo.append(job)  # a torn file cannot exist (atomic writes), but a hand-edited one can
             continue
         if found != digest:
-            raise ValueError(f"{path}: made with other parameters (bundle, policy, seed, time_limit_s or "
-                             f"delay_steps; fingerprint {found} != {digest}); use another output_dir or "
+            raise ValueError(f"{path}: made with other parameters (bundle, policy, chunk_source, seed, time_limit_s, "
+                             f"delay_steps or render_size; fingerprint {found} != {digest}); use another output_dir or "
                              "overwrite=true")
     return todo
 
@@ -179,7 +185,7 @@ def run_jobs(cfg: Any, jobs: list[TrialJob], workers: int = 1) -> list[dict]:
     _check_thresholds(cfg, jobs)
     todo = _pending(cfg, jobs, digest)
     if todo and (workers <= 1 or len(todo) == 1):
-        _init_worker(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads, cfg.render_size)
+        _init_worker(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads, cfg.render_size, cfg.chunk_source)
         for job in tqdm(todo, desc="trials", unit="trial"):
             _run_one(cfg, job, digest)
     elif todo:
@@ -189,7 +195,8 @@ def run_jobs(cfg: Any, jobs: list[TrialJob], workers: int = 1) -> list[dict]:
         # spawn: forked torch/MuJoCo-EGL state is not safe to share
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads, cfg.render_size)) as pool:
+                                 initargs=(cfg.bundle_dir, cfg.policy_dir, cfg.device, cfg.threads, cfg.render_size,
+                                           cfg.chunk_source)) as pool:
             futures = {pool.submit(_run_one, cfg, job, digest): job for job in todo}
             for fut in tqdm(as_completed(futures), total=len(futures), desc="trials", unit="trial"):
                 job = futures[fut]
@@ -233,25 +240,36 @@ def _table(header: list[str], rows: list[list[str]]) -> tuple[str, str]:
     return buf.getvalue(), "\n".join(md) + "\n"
 
 
-def tables(cells: dict[str, dict[str, dict]], methods: list[str]) -> dict[str, tuple[str, str]]:
-    """``table2`` (Task 1 static/dynamic stage-wise + full), ``task2`` and ``smoothness`` tables (success in %)."""
+def tables(cells: dict[str, dict[str, dict]], methods: list[str],
+           chunk_source: str = "policy") -> dict[str, tuple[str, str]]:
+    """``table2`` (Task 1 static/dynamic stage-wise + full), ``task2`` and ``smoothness`` tables (success in %).
+
+    The first column names the chunk source when it is not the policy (``Method [expert]``).
+    """
+    first = "Method" if chunk_source == "policy" else f"Method [{chunk_source} chunks]"
+
+    def label(m: str) -> str:
+        return method_label(m, chunk_source)
+
     t1 = [s for s in ("static_obstacle", "dynamic_obstacle") if any(s in cells[m] for m in methods)]
-    header = ["Method"] + [f"{s.split('_')[0].capitalize()} {STAGE_LABELS[st]} (%)" for s in t1 for st in STAGES]
-    rows = [[METHOD_LABELS[m]] + [_pct(cells[m].get(s), st) for s in t1 for st in STAGES] for m in methods]
+    header = [first] + [f"{s.split('_')[0].capitalize()} {STAGE_LABELS[st]} (%)" for s in t1 for st in STAGES]
+    rows = [[label(m)] + [_pct(cells[m].get(s), st) for s in t1 for st in STAGES] for m in methods]
     out = {}
     if t1:
         out["table2"] = _table(header + ["Trials"],
                                [r + [str(_trials(cells[m], t1))] for r, m in zip(rows, methods, strict=True)])
-    if any("moving_target" in cells[m] for m in methods):
-        rows = [[METHOD_LABELS[m], _pct(cells[m].get("moving_target"), "full"),
-                 str(_trials(cells[m], ["moving_target"]))] for m in methods]
-        out["task2"] = _table(["Method", "Moving target success (%)", "Trials"], rows)
+    t2 = [s for s in ("moving_target", "moving_target_static") if any(s in cells[m] for m in methods)]
+    if t2:
+        names = {"moving_target": "Moving target", "moving_target_static": "Static target"}
+        rows = [[label(m)] + [_pct(cells[m].get(s), "full") for s in t2] + [str(_trials(cells[m], t2))]
+                for m in methods]
+        out["task2"] = _table([first] + [f"{names[s]} success (%)" for s in t2] + ["Trials"], rows)
     keys = ("mean_jerk", "max_jerk", "mean_jump", "max_jump", "executed_per_chunk", "inferences", "events")
     rows = []
     for m in methods:
         pooled = _pooled(cells[m])
-        rows.append([METHOD_LABELS[m]] + ["-" if pooled[k] is None else f"{pooled[k]:.4g}" for k in keys])
-    out["smoothness"] = _table(["Method", "Mean jerk (m/s^3)", "Max jerk (m/s^3)", "Mean transition jump",
+        rows.append([label(m)] + ["-" if pooled[k] is None else f"{pooled[k]:.4g}" for k in keys])
+    out["smoothness"] = _table([first, "Mean jerk (m/s^3)", "Max jerk (m/s^3)", "Mean transition jump",
                                 "Max transition jump", "Executed actions per chunk", "Inferences per trial",
                                 "Events per trial"], rows)
     return out
@@ -294,7 +312,7 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     from eventvla.io import atomic_write_json, atomic_write_text, mark_done
     from eventvla.sim import figures
 
-    check_names(cfg.methods, cfg.settings)
+    check_names(cfg.methods, cfg.settings, cfg.chunk_source)
     if cfg.trials < 1 or not cfg.methods or not cfg.settings:
         raise ValueError(f"config keys 'trials' ({cfg.trials}), 'methods', 'settings': need >= 1 of each")
     if cfg.horizon_setting not in SETTINGS:
@@ -310,19 +328,21 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     for rec in records:
         by_cell.setdefault((rec["method"], rec["setting"]), []).append(rec)
     cells = {m: {s: success_summary(by_cell[(m, s)]) for s in cfg.settings} for m in cfg.methods}
-    results = rounded({"format": RESULTS_FORMAT, "methods": list(cfg.methods), "settings": list(cfg.settings),
+    results = rounded({"format": RESULTS_FORMAT, "chunk_source": cfg.chunk_source,
+                       "methods": list(cfg.methods), "settings": list(cfg.settings),
                        "trials": cfg.trials, "seed": cfg.seed, "time_limit_s": cfg.time_limit_s,
                        "delay_steps": cfg.delay_steps, "fingerprint": fingerprint(cfg), "cells": cells,
                        "smoothness": {m: _pooled(cells[m]) for m in cfg.methods}})
-    for name, (csv_text, md_text) in tables(cells, list(cfg.methods)).items():
+    for name, (csv_text, md_text) in tables(cells, list(cfg.methods), cfg.chunk_source).items():
         atomic_write_text(out / f"{name}.csv", csv_text)
         atomic_write_text(out / f"{name}.md", md_text)
     atomic_write_json(out / "results.json", results)
-    figures.aggregate_bars(cells, list(cfg.methods), list(cfg.settings), out / "figures" / "aggregate.png")
+    figures.aggregate_bars(cells, list(cfg.methods), list(cfg.settings), out / "figures" / "aggregate.png",
+                           chunk_source=cfg.chunk_source)
     horizon = {m: by_cell[(m, cfg.horizon_setting)][min(cfg.horizon_trial, cfg.trials - 1)]
                for m in cfg.methods if (m, cfg.horizon_setting) in by_cell}
     if horizon:
-        figures.execution_horizon(horizon, out / "figures" / "execution_horizon.png")
+        figures.execution_horizon(horizon, out / "figures" / "execution_horizon.png", chunk_source=cfg.chunk_source)
     save_resolved(cfg, out)
     sim_s = sum(r["sim_time_s"] for r in records)
     atomic_write_json(out / "run_info.json", {"wall_s": wall_s, "trials_total": len(records),

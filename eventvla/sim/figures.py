@@ -16,10 +16,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-SETTING_COLOURS = {"static_obstacle": "#4C72B0", "dynamic_obstacle": "#DD8452", "moving_target": "#55A868"}
+SETTING_COLOURS = {"static_obstacle": "#4C72B0", "dynamic_obstacle": "#DD8452", "moving_target": "#55A868",
+                   "moving_target_static": "#8172B3"}
 CAUSE_COLOURS = {"initial": "#1F77B4", "gap": "#7F7F7F", "event": "#D62728"}
 SETTING_LABELS = {"static_obstacle": "Task 1 static obstacle", "dynamic_obstacle": "Task 1 dynamic obstacle",
-                  "moving_target": "Task 2 moving target"}
+                  "moving_target": "Task 2 moving target", "moving_target_static": "Task 2 static target"}
 
 
 def _plt():
@@ -43,30 +44,35 @@ def _save(fig: Any, path: Path | str) -> Path:
 
 
 def aggregate_bars(cells: dict[str, dict[str, dict]], methods: list[str], settings: list[str],
-                   path: Path | str) -> Path:
-    """Stacked full-task success (%) per method, one segment per setting."""
-    from eventvla.sim.replay import METHOD_LABELS
+                   path: Path | str, chunk_source: str = "policy") -> Path:
+    """Stacked full-task success (%) per method, one segment per setting, each segment labelled with
+    its value; the y-axis ends just above the tallest stack."""
+    from eventvla.sim.replay import method_label
 
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(methods) + 1.5), 3.6))
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(methods) + 1.5), 3.8))
     bottom = [0.0] * len(methods)
     for s in settings:
         heights = [100.0 * (cells[m].get(s, {}).get("full", {}).get("rate") or 0.0) for m in methods]
-        ax.bar(range(len(methods)), heights, bottom=bottom, color=SETTING_COLOURS.get(s),
-               label=SETTING_LABELS.get(s, s), edgecolor="white", linewidth=0.5)
+        bars = ax.bar(range(len(methods)), heights, bottom=bottom, color=SETTING_COLOURS.get(s),
+                      label=SETTING_LABELS.get(s, s), edgecolor="white", linewidth=0.5)
+        ax.bar_label(bars, labels=[f"{h:.0f}" if h >= 5 else "" for h in heights], label_type="center",
+                     fontsize=6, color="white")
         bottom = [b + h for b, h in zip(bottom, heights, strict=True)]
-    ax.set_xticks(range(len(methods)), [METHOD_LABELS.get(m, m) for m in methods], rotation=30, ha="right")
-    ax.set_ylabel("full-task success (%), stacked")
-    ax.set_ylim(0, 100 * len(settings) * 1.02)
-    ax.legend(fontsize=7, loc="upper left")
-    ax.set_title("Aggregate full-task success", fontsize=9)
+    for i, total in enumerate(bottom):
+        ax.text(i, total + 1, f"{total:.0f}", ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(range(len(methods)), [method_label(m, chunk_source) for m in methods], rotation=30, ha="right")
+    ax.set_ylabel(f"full-task success (%), stacked over {len(settings)} settings", fontsize=8)
+    ax.set_ylim(0, max(10.0, max(bottom, default=0.0)) * 1.25)
+    ax.legend(fontsize=7, loc="upper left", ncol=2)
+    ax.set_title(f"Aggregate full-task success ({chunk_source} chunks)", fontsize=9)
     return _save(fig, path)
 
 
-def execution_horizon(records: dict[str, dict], path: Path | str) -> Path:
+def execution_horizon(records: dict[str, dict], path: Path | str, chunk_source: str = "policy") -> Path:
     """Executed actions per chunk over time, one panel per method's trial: each chunk is a bar from its
     arrival to the next arrival whose height is the number of its actions that were executed."""
-    from eventvla.sim.replay import METHOD_LABELS
+    from eventvla.sim.replay import method_label
 
     plt = _plt()
     n = len(records)
@@ -84,13 +90,14 @@ def execution_horizon(records: dict[str, dict], path: Path | str) -> Path:
             bars[-1].set_alpha(0.4)  # the last chunk is cut by the end of the trial
         for p in rec["perturbations"]:
             ax.axvline(p["t"], color="#FF9F1C", linewidth=0.8, alpha=0.8)
-        ax.set_ylabel(METHOD_LABELS.get(method, method), rotation=0, ha="right", va="center", fontsize=7)
+        ax.set_ylabel(method_label(method, chunk_source), rotation=0, ha="right", va="center", fontsize=7)
         ax.set_ylim(0, max([rec["scheduler"]["horizon"], *ys]) + 2)
         ax.tick_params(labelsize=7)
     axes[-1, 0].set_xlabel("time (s); bar = one chunk from its arrival to the next (height: actions executed); "
                            "red = event-triggered, grey = gap, orange line = perturbation", fontsize=7)
     first = next(iter(records.values()))
-    fig.suptitle(f"Executed actions per chunk ({first['setting']}, trial {first['trial']})", fontsize=9)
+    fig.suptitle(f"Executed actions per chunk ({first['setting']}, trial {first['trial']}, {chunk_source} chunks)",
+                 fontsize=9)
     return _save(fig, path)
 
 

@@ -21,8 +21,6 @@ Usage:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -42,15 +40,31 @@ METHODS: dict[str, dict[str, Any]] = {
     "gap25": {"name": "fixed_gap", "gap_steps": 25},
     "gap45": {"name": "fixed_gap", "gap_steps": 45},
     "event": {"name": "event"},
+    # the event scheduler triggered by the world's own perturbation messages (an upper bound of the
+    # learned estimator; eventvla.sim.expert.PerturbationOracle)
+    "event_oracle": {"name": "event"},
 }
+#: Methods whose estimator is the world's perturbation oracle instead of the bundle's decoder.
+ORACLE_METHODS: tuple[str, ...] = ("event_oracle",)
 METHOD_LABELS = {"sync": "Synchronous", "dynamicvla": "DynamicVLA", "rtc": "RTC", "gap0": "Fixed g=0",
-                 "gap5": "Fixed g=5", "gap25": "Fixed g=25", "gap45": "Fixed g=45", "event": "Ours (event)"}
-#: The paper's three evaluation settings: (task, condition).
+                 "gap5": "Fixed g=5", "gap25": "Fixed g=25", "gap45": "Fixed g=45", "event": "Ours (event)",
+                 "event_oracle": "Event oracle"}
+#: Where a chunk comes from: the fine-tuned policy, or the scripted teleoperator (eventvla.sim.expert).
+CHUNK_SOURCES: tuple[str, ...] = ("policy", "expert")
+#: The paper's three evaluation settings, and Task 2 without the plate moving: (task, condition).
 SETTINGS: dict[str, tuple[str, str]] = {
     "static_obstacle": ("pick_place", "static"),
     "dynamic_obstacle": ("pick_place", "dynamic"),
     "moving_target": ("moving_target", "dynamic"),
+    "moving_target_static": ("moving_target", "static"),
 }
+
+
+def method_label(method: str, chunk_source: str = "policy") -> str:
+    """The table/figure label of a method; an expert RTC row says it runs RTC's schedule unguided."""
+    if chunk_source == "expert" and METHODS[method].get("name") == "rtc":
+        return "RTC (schedule only, no guidance)"
+    return METHOD_LABELS[method]
 STAGES = ("pick", "avoid", "place", "full")
 
 
@@ -82,8 +96,10 @@ class ReplayConfig:
         bundle_dir: Deployment bundle folder (``eventvla export``).
         policy_dir: Fine-tuned policy checkpoint (``eventvla finetune`` output).
         output_dir: Where trial JSONs, ``summary.json`` and videos go.
-        method: One of ``sync dynamicvla rtc gap0 gap5 gap25 gap45 event``.
-        setting: ``static_obstacle``, ``dynamic_obstacle`` or ``moving_target``.
+        method: One of ``sync dynamicvla rtc gap0 gap5 gap25 gap45 event event_oracle``.
+        setting: ``static_obstacle``, ``dynamic_obstacle``, ``moving_target`` or ``moving_target_static``.
+        chunk_source: ``policy`` (the fine-tuned policy) or ``expert`` (the scripted teleoperator
+            plans each chunk from the scene at the request; isolates the scheduler from the policy).
         trials: Number of trials; trial i uses world and flow-noise seed ``seed + i``.
         seed: First trial seed (the same seeds give every method the same layouts).
         time_limit_s: Episode time limit (sim seconds); the world also stops after success.
@@ -104,6 +120,7 @@ class ReplayConfig:
     output_dir: str = "${run_dir}/replay/${method}_${setting}"
     method: str = "event"
     setting: str = "dynamic_obstacle"
+    chunk_source: str = "policy"
     trials: int = 5
     seed: int = 0
     time_limit_s: float = 12.0
@@ -115,8 +132,12 @@ class ReplayConfig:
     overwrite: bool = False
 
 
-def check_names(methods: list[str] | tuple[str, ...], settings: list[str] | tuple[str, ...]) -> None:
-    """Raises ValueError naming the unknown method or setting and the allowed ones."""
+def check_names(methods: list[str] | tuple[str, ...], settings: list[str] | tuple[str, ...],
+                chunk_source: str = "policy") -> None:
+    """Raises ValueError naming the unknown method, setting or chunk source and the allowed ones."""
+    if chunk_source not in CHUNK_SOURCES:
+        raise ValueError(f"config key 'chunk_source': unknown source {chunk_source!r}; expected one of "
+                         f"{list(CHUNK_SOURCES)}")
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"config key 'method(s)': unknown method {m!r}; expected one of {list(METHODS)}")
@@ -201,40 +222,43 @@ class Replayer:
 
     Args:
         bundle: Bundle folder (``eventvla export``).
-        policy: Policy checkpoint (``eventvla.policy.adapter.load_policy``).
+        policy: Policy checkpoint (``eventvla.policy.adapter.load_policy``); not loaded when
+            ``chunk_source="expert"``.
         device: Policy device.
         threads: torch CPU threads (1: the same floating-point results on every machine).
+        render_size: See ``ReplayConfig.render_size``.
+        chunk_source: ``policy`` or ``expert`` (see ``ReplayConfig.chunk_source``).
     """
 
     def __init__(self, bundle: Path | str, policy: Path | str, device: str = "cpu", threads: int = 1,
-                 render_size: int = 0):
+                 render_size: int = 0, chunk_source: str = "policy"):
         os.environ.setdefault("MUJOCO_GL", "egl")
         import torch
 
         from eventvla.policy.adapter import load_policy
         from eventvla.runtime.bundle import load_bundle
 
+        check_names([], [], chunk_source)
         if threads > 0:
             torch.set_num_threads(threads)
+        self.chunk_source = chunk_source
         self.bundle = load_bundle(bundle)
-        self.policy = load_policy(policy, device=device)
         self.policy_dir = Path(policy).resolve()
         self.image_size = int(self.bundle.image_shape[1])
         self.render_size = int(render_size)
         if self.bundle.image_shape[1] != self.bundle.image_shape[2]:
             raise ValueError(f"{self.bundle.path}: the bundle's cameras are {self.bundle.image_shape[1:]} px; "
                              "the sim world renders square images")
+        if chunk_source == "expert":  # the scripted operator plans every chunk: no policy to load
+            self.policy, self.policy_matches_bundle = None, True
+            return
+        self.policy = load_policy(policy, device=device)
         if tuple(self.bundle.cameras) != tuple(self.policy.cameras):
             raise ValueError(f"{self.bundle.path}: bundle cameras {self.bundle.cameras} differ from the policy's "
                              f"{list(self.policy.cameras)} ({policy})")
         recorded = self.bundle.meta.get("policy", {}).get("checkpoint")
         # the anchor features come from this policy's forward: they must be the bundle encoder's
         self.policy_matches_bundle = recorded is None or Path(recorded).resolve() == self.policy_dir
-
-    def fingerprint(self, **params: Any) -> str:
-        """Hash of what determines a trial besides (method, setting, trial): resume refuses a mismatch."""
-        doc = {"bundle": self.bundle.meta.get("files_sha256"), "policy": str(self.policy_dir), **params}
-        return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def run_trial(self, method: str, setting: str, trial: int, seed: int = 0, time_limit_s: float = 12.0,
                   delay_steps: int | None = None, video: VideoOptions | None = None,
@@ -249,28 +273,39 @@ class Replayer:
             delay_steps: Simulated inference delay d (None: the method's own).
             video, video_path: Write the trial's mp4 there (scene camera + score strip).
         """
-        from eventvla.runtime.api import Controller
+        from eventvla.runtime.api import Controller, policy_callable
         from eventvla.runtime.loop import run_episode
+        from eventvla.sim.expert import ORACLE_THRESHOLD, ExpertChunks, PerturbationOracle
         from eventvla.sim.world import World, WorldConfig
 
         check_names([method], [setting])
         task, condition = SETTINGS[setting]
         sched = scheduler_for(self.bundle, method, delay_steps)
         trial_seed = int(seed) + int(trial)
-        ctl = Controller(self.bundle, self.policy, scheduler=sched, task=task, clock="sim", seed=trial_seed)
-        threshold = self.bundle.threshold(task) if sched.name == "event" else None
+        oracle = method in ORACLE_METHODS
         frames: list[np.ndarray] = []
         max_steps = int(round(time_limit_s * sched.control_hz))
         wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
                            seed=trial_seed, time_limit_s=time_limit_s)
-        with World(wcfg) as world, ctl:
+        with World(wcfg) as world:
             env = AsRecorded(world, self.image_size) if self.render_size else world
+            policy: Any = self.policy
+            if self.chunk_source == "expert":
+                policy = ExpertChunks(world, sched.horizon, seed=trial_seed)
+                env = policy.watch(env)
+            elif oracle:  # the oracle's anchor is the request's time, not the policy's vision features
+                policy = _without_features(policy_callable(self.policy, seed=trial_seed, task=task))
+            ctl = Controller(self.bundle, policy, scheduler=sched, task=task, clock="sim", seed=trial_seed,
+                             estimator=PerturbationOracle(world) if oracle else None,
+                             threshold=ORACLE_THRESHOLD if oracle else None)
+            threshold = ctl.runtime.scheduler.threshold
             if video_path is not None:
                 def on_step(_tick: int, obs: Any, _action: np.ndarray) -> None:
                     frames.append(obs.images["front"])
             else:
                 on_step = None
-            result = run_episode(env, ctl.runtime, max_steps=max_steps, on_step=on_step)
+            with ctl:
+                result = run_episode(env, ctl.runtime, max_steps=max_steps, on_step=on_step)
             stages, stage_times = world.stages(), world.stage_times()
             perturbations = [p.to_json() for p in world.perturbations]
             done, contact, sim_t = bool(world.done), bool(world.obstacle_contact), world.t
@@ -280,8 +315,10 @@ class Replayer:
         ticks = records["ticks"]
         record = {
             "format": TRIAL_FORMAT, "method": method, "setting": setting, "task": task, "condition": condition,
-            "trial": int(trial), "seed": trial_seed, "time_limit_s": float(time_limit_s),
-            "scheduler": dataclasses.asdict(sched), "threshold": threshold,
+            "chunk_source": self.chunk_source, "trial": int(trial), "seed": trial_seed,
+            "time_limit_s": float(time_limit_s), "scheduler": dataclasses.asdict(sched),
+            "estimator": None if threshold is None else ("perturbation_oracle" if oracle else "bundle"),
+            "threshold": threshold,
             "policy_matches_bundle": self.policy_matches_bundle,
             "stages": {k: bool(stages[k]) for k in STAGES}, "stage_times": stage_times,
             "obstacle_contact": contact, "done": done, "steps": result.steps, "sim_time_s": sim_t,
@@ -298,6 +335,13 @@ class Replayer:
         if video_path is not None and frames:
             write_trial_video(video_path, frames, record, video or VideoOptions(enabled=True))
         return record
+
+
+def _without_features(policy_fn: Any) -> Any:
+    def call(request: Any) -> Any:
+        return dataclasses.replace(policy_fn(request), features=None)
+
+    return call
 
 
 # ----------------------------------------------------------------------------- video

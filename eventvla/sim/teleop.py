@@ -15,6 +15,7 @@ Usage:
 
 from __future__ import annotations
 
+import copy
 from collections import deque
 
 import numpy as np
@@ -69,6 +70,14 @@ class ScriptedTeleop:
         """The command ``[x, y, z, gripper]`` for this control step."""
         self._snapshots.append(self.world.scene_snapshot())
         seen = self._snapshots[0]  # the oldest kept = reaction_delay_s ago (or the first one)
+        return self.command(obs, seen)
+
+    def command(self, obs: Observation, seen: dict[str, np.ndarray]) -> np.ndarray:
+        """The command for this control step given the scene as perceived (``seen``: a scene snapshot).
+
+        :meth:`act` perceives through the reaction delay; a planner that imagines the operator's
+        next steps (``eventvla.sim.expert``) calls this with the snapshots it has.
+        """
         if self._cmd is None:
             self._cmd = obs.state[:3].astype(np.float64).copy()
             self._grip = float(obs.state[3] > 0.75)
@@ -81,6 +90,25 @@ class ScriptedTeleop:
         self.plan_log.append((obs.t, waypoint.copy(), self.phase))
         self._noise = 0.85 * self._noise + 0.15 * self.rng.normal(0.0, self.tremor, 3)
         return np.array([*(self._cmd + self._noise), self._grip], dtype=np.float32)
+
+    def resume_from(self, command_xyz: np.ndarray, velocity_xyz: np.ndarray) -> None:
+        """Continues the current phase from where the robot's command really is (and moves).
+
+        Used when the operator's own commands were not executed as given (blended, dropped, held):
+        the mind keeps its phase and timers, the motion restarts from the executed command.
+        """
+        if self._cmd is None:
+            return
+        self._cmd = np.asarray(command_xyz, np.float64)[:3] - self._noise
+        self._vel = np.asarray(velocity_xyz, np.float64)[:3].copy()
+
+    def clone(self) -> ScriptedTeleop:
+        """An independent copy of the operator's mind (phase, command, motion, noise state), same world."""
+        twin = copy.copy(self)
+        twin.rng = copy.deepcopy(self.rng)
+        twin._snapshots = deque(self._snapshots, maxlen=self._snapshots.maxlen)
+        twin.plan_log = []
+        return twin
 
     # ---------------------------------------------------------------- planning
     def _enter(self, phase: str, t: float) -> None:

@@ -117,7 +117,7 @@ def test_replay_cli_reports_and_rejects_bad_input(run_dir, tmp_path):  # noqa: F
             "--output", str(out), "trials=1", "time_limit_s=0.5", "method=rtc", "setting=moving_target"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert "rtc / moving_target: pick" in res.output and (out / "summary.json").is_file()
+    assert "rtc / moving_target (policy chunks): pick" in res.output and (out / "summary.json").is_file()
     rec = json.loads(trial_path(out / "trials", "rtc", "moving_target", 0).read_text())
     assert rec["accounting"]["initial_wait_ticks"] == 8 and rec["scheduler"]["execution_horizon"] == 28
     res = runner.invoke(app, [*args[:-2], "method=ours"])
