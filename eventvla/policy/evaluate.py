@@ -1,11 +1,20 @@
 """How well a policy checkpoint reproduces the demonstrations: action-chunk error per condition.
 
 For anchors ``j`` of each episode (every ``anchor_stride`` frames, full chunks only) the policy predicts
-``Â_j`` from frame ``j`` (flow noise seeded per (episode, anchor)); the error is the MSE between ``Â_j`` and
-the demonstrated ``A_j`` over all H steps and action dims, in the policy's normalised action space (the
-event-label space). The trivial baseline holds still: every action equals the current state. Static
-episodes are the checkpoint's held-out ones when it has any; dynamic anchors are split by whether the
-chunk window contains a perturbation (there the demo reacts and a static-trained policy should not).
+``Â_j`` from frame ``j`` (flow noise seeded per (episode, anchor)) and is compared with the demonstrated
+``A_j`` two ways:
+
+* the MSE over all H steps and action dims in the policy's normalised action space (the event-label
+  space), and
+* in units a person can judge: the mean absolute error of x, y and z in mm (over the chunk, and of
+  its first action, where a bias shows), and the gripper's open/close agreement (the share of steps
+  where predicted and demonstrated gripper commands fall on the same side of 0.5).
+
+The trivial baseline holds still, holding the *command* the robot was executing at frame ``j`` (the
+demonstrated action of frame ``j - 1``; frame 0: its own), as a robot told to wait would: holding the
+measured state instead would count the gripper's squeeze on a held cube as an error. Static episodes are
+the checkpoint's held-out ones when it has any; dynamic anchors are split by whether the chunk window
+contains a perturbation (there the demo reacts and a static-trained policy should not).
 
 Usage:
     report = evaluate_policy("runs/x/finetune", "runs/x/dataset")
@@ -33,8 +42,11 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
 
     Returns:
         ``{"static": {...}, "dynamic": {...}, "dynamic_perturbed": {...}, "dynamic_unperturbed": {...},
-        "static_source": str, ...}``; each block: ``policy_mse``, ``hold_mse``, ``ratio_to_hold``,
-        ``anchors``, ``episodes``.
+        "static_source": str, ...}``; each block: ``policy_mse``, ``hold_mse``, ``ratio_to_hold``
+        (normalised space, all dims), ``policy_mse_xyz``, ``hold_mse_xyz``, ``ratio_to_hold_xyz``
+        (without the gripper), ``policy_mm`` / ``hold_mm`` (mean abs x, y, z error in mm over the chunk),
+        ``policy_mm_step0`` / ``hold_mm_step0`` (first action, signed mean in ``policy_bias_mm_step0``),
+        ``policy_gripper_agreement`` / ``hold_gripper_agreement`` (0..1), ``anchors``, ``episodes``.
     """
     import torch
 
@@ -64,54 +76,72 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
             continue
         with torch.no_grad():
             scored = list(_score(policy, dataset_root, episodes, anchor_stride, batch_size))
-        for ep, j, err_p, err_h in scored:
+        for row in scored:
+            ep, j = row["episode"], row["anchor"]
             if condition == "static":
-                rows["static"].append((ep, err_p, err_h))
+                rows["static"].append(row)
             else:
                 window = range(j, j + policy.chunk_size)
                 hit = any(p in window for p in infos[ep].perturbation_frames)
-                rows["dynamic_perturbed" if hit else "dynamic_unperturbed"].append((ep, err_p, err_h))
+                rows["dynamic_perturbed" if hit else "dynamic_unperturbed"].append(row)
     rows["dynamic"] = rows["dynamic_perturbed"] + rows["dynamic_unperturbed"]
     report = {k: _summary(v) for k, v in rows.items()}
     report.update({"static_source": source, "checkpoint": str(checkpoint), "dataset_root": str(dataset_root),
                    "anchor_stride": anchor_stride, "space": "normalize_actions (dataset q01/q99 -> [-1, 1])",
+                   "hold": "the command being executed at the anchor (demonstrated action of the previous frame)",
                    "variant": policy.variant})
     return report
 
 
 def _score(policy, root, episodes, stride, batch_size):
-    """Yields (episode, anchor, policy MSE, hold MSE) for full-chunk anchors of ``episodes``."""
+    """Yields one row per full-chunk anchor of ``episodes``: the errors of the policy and of holding."""
     import torch
 
     from eventvla.policy.data import open_dataset
+    from eventvla.policy.memory import arrow_table, column_array
 
     ds = open_dataset(root, episodes, policy.chunk_size)
-    ep_col = np.asarray(ds.hf_dataset["episode_index"])
-    frame_col = np.asarray(ds.hf_dataset["frame_index"])
+    table = arrow_table(ds.hf_dataset)
+    ep_col, frame_col = column_array(table, "episode_index"), column_array(table, "frame_index")
+    action_col = column_array(table, "action").astype(np.float32)
     todo = []
     for ep in episodes:
         rows = np.flatnonzero(ep_col == ep)
         n = len(rows)
         for j in range(0, n - policy.chunk_size + 1, stride):
-            todo.append((int(ep), int(frame_col[rows[j]]), int(rows[j])))
+            prev = rows[max(j - 1, 0)]  # the command being executed when frame j was observed
+            todo.append((int(ep), int(frame_col[rows[j]]), int(rows[j]), action_col[prev]))
+    xyz = slice(0, min(3, policy.action_dim))
     for start in range(0, len(todo), batch_size):
         part = todo[start:start + batch_size]
-        items = [ds[r] for _, _, r in part]
-        out = policy.predict_chunk(policy.make_batch(items), policy.flow_noise([ep * 100_003 + j for ep, j, _ in part]))
+        items = [ds[r] for _, _, r, _ in part]
+        out = policy.predict_chunk(policy.make_batch(items),
+                                   policy.flow_noise([ep * 100_003 + j for ep, j, _, _ in part]))
         demo = torch.stack([it["action"] for it in items]).float()
-        state = torch.stack([it["observation.state"] for it in items]).float()
-        hold = state[:, None, : policy.action_dim].expand_as(demo)
-        nd, npred, nhold = (policy.normalize_actions(x) for x in (demo, out.actions, hold))
-        err_p = ((npred - nd) ** 2).mean(dim=(1, 2))
-        err_h = ((nhold - nd) ** 2).mean(dim=(1, 2))
-        for (ep, j, _), ep_err, h_err in zip(part, err_p.tolist(), err_h.tolist(), strict=True):
-            yield ep, j, ep_err, h_err
+        hold = torch.as_tensor(np.stack([cmd for *_, cmd in part]))[:, None, :].expand_as(demo)
+        for (ep, j, _, _), d, p, h in zip(part, demo, out.actions.float(), hold, strict=True):
+            yield {"episode": ep, "anchor": j, **_errors(policy, d, p, "policy", xyz), **_errors(policy, d, h, "hold", xyz)}
 
 
-def _summary(rows: list) -> dict:
+def _errors(policy, demo, pred, name: str, xyz: slice) -> dict[str, float]:
+    """One chunk's errors of ``pred`` against ``demo`` (both (H, action_dim) robot units)."""
+    nd, npred = policy.normalize_actions(demo), policy.normalize_actions(pred)
+    diff_mm = (pred[:, xyz] - demo[:, xyz]) * 1000.0
+    out = {f"{name}_mse": float(((npred - nd) ** 2).mean()),
+           f"{name}_mse_xyz": float(((npred[:, xyz] - nd[:, xyz]) ** 2).mean()),
+           f"{name}_mm": float(diff_mm.abs().mean()), f"{name}_mm_step0": float(diff_mm[0].abs().mean()),
+           f"{name}_bias_mm_step0": float(diff_mm[0].mean())}
+    if policy.action_dim > 3:  # the gripper: the last action dimension, a 0 (closed) .. 1 (open) command
+        out[f"{name}_gripper_agreement"] = float(((pred[:, -1] > 0.5) == (demo[:, -1] > 0.5)).float().mean())
+    return out
+
+
+def _summary(rows: list[dict]) -> dict:
     if not rows:
         return {"anchors": 0, "episodes": 0}
-    p = np.array([r[1] for r in rows])
-    h = np.array([r[2] for r in rows])
-    return {"policy_mse": float(p.mean()), "hold_mse": float(h.mean()), "ratio_to_hold": float(p.mean() / max(h.mean(), 1e-12)),
-            "policy_mse_median": float(np.median(p)), "anchors": len(rows), "episodes": len({r[0] for r in rows})}
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k not in ("episode", "anchor")}
+    out["ratio_to_hold"] = out["policy_mse"] / max(out["hold_mse"], 1e-12)
+    out["ratio_to_hold_xyz"] = out["policy_mse_xyz"] / max(out["hold_mse_xyz"], 1e-12)
+    out["policy_mse_median"] = float(np.median([r["policy_mse"] for r in rows]))
+    out.update(anchors=len(rows), episodes=len({r["episode"] for r in rows}))
+    return out

@@ -66,6 +66,12 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     assert report["static_source"] == "heldout" and report["static"]["episodes"] == 1
     assert report["static"]["anchors"] == 2 and report["dynamic_perturbed"]["anchors"] == 4
     assert report["static"]["policy_mse"] > 0 and report["static"]["hold_mse"] > 0
+    # errors in mm and gripper agreement; the hold is the command being executed, one step behind
+    # the demonstration's first action (the teleoperator moves at most about 8 mm per step)
+    block = report["static"]
+    assert 0 <= block["hold_mm_step0"] < 10 and block["policy_mm"] > 0 and block["hold_mm"] > block["hold_mm_step0"]
+    assert 0 <= block["policy_gripper_agreement"] <= 1 and 0 <= block["hold_gripper_agreement"] <= 1
+    assert block["ratio_to_hold_xyz"] == block["policy_mse_xyz"] / block["hold_mse_xyz"]
 
     # The adapter reloads in a fresh, offline process and predicts the same chunk for the same noise.
     policy = load_policy(run, expect_variant="tiny", device="cpu")
