@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 #: What to do with a grid frame where a stream has no sample young enough (see resample.py).
 ON_MISSING = ("drop", "reject")
+STATE_AT = ("camera", "grid")
 
 
 # CameraSpec and EventSpec are values of dict fields: OmegaConf builds such elements during the merge
@@ -102,7 +103,12 @@ class TopicMap:
         stamp_reorder_s: Header stamps of a stream may step back by up to this much (stamp jitter
             of a fast stream, e.g. 100 Hz joint states with a few ms of jitter): such samples are
             sorted by stamp. A larger step back is an error ("stamps go backwards").
+        state_at: When the state is sampled for a frame: ``camera`` (default), at the stamp of the
+            first camera's image used for that frame, so the state is the robot's at the moment the
+            image shows; ``grid``, at the grid time like every other stream (half a period after
+            the image with the default phase; the behaviour before this key existed).
         cameras: Camera name -> spec (feature ``observation.images.<name>``, stamps ``stamp.<name>``).
+            The first one is the reference camera of ``state_at=camera``.
         state: ``observation.state`` (stamps ``stamp.state``).
         action: ``action`` (stamps ``stamp.action``).
         events: Event name -> spec (feature ``event.<name>``).
@@ -115,6 +121,7 @@ class TopicMap:
     image_size: list[int] = field(default_factory=lambda: [64, 64])
     grid_phase: float = 0.5
     stamp_reorder_s: float = 0.01
+    state_at: str = "camera"
     cameras: dict[str, CameraSpec] = field(default_factory=dict)
     state: VectorSpec = field(default_factory=VectorSpec)
     action: VectorSpec = field(default_factory=VectorSpec)

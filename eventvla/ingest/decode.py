@@ -192,9 +192,14 @@ def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Ep
     if len(grid) == 0:
         raise LogError(str(path), "streams do not overlap in time (no frame where every stream has started)", i)
     held, ok_all, missing = {}, np.ones(len(grid), bool), {}
-    for name in streams:
+    # cameras first: with state_at=camera the state is sampled at the reference camera's image stamps
+    for name in sorted(streams, key=lambda n: n not in tm.cameras):
         spec = tm.cameras.get(name) or (tm.state if name == "state" else tm.action)
-        index, ok, age = hold(stamps[name], grid, spec.max_age_s)
+        at = grid
+        if name == "state" and tm.state_at == "camera" and tm.cameras:
+            ref = next(iter(tm.cameras))
+            at = np.where(held[ref][1] < np.inf, stamps[ref][held[ref][0]], grid)  # before the first image: grid
+        index, ok, age = hold(stamps[name], at, spec.max_age_s)
         held[name] = (index, age)
         missing[name] = int((~ok).sum())
         ok_all &= ok

@@ -26,7 +26,7 @@ from typing import Any
 
 from eventvla.cli.common import UserError
 from eventvla.episodes import EpisodeInfo, write_episode_infos
-from eventvla.ingest.config import ON_MISSING, ImportConfig
+from eventvla.ingest.config import ON_MISSING, STATE_AT, ImportConfig
 from eventvla.ingest.decode import Episode, LogResult, decode_log
 from eventvla.ingest.errors import (
     EXIT_BAD_INPUT,
@@ -95,6 +95,8 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
     """
     if cfg.on_missing not in ON_MISSING:
         raise UserError(f"on_missing={cfg.on_missing!r}, expected one of {ON_MISSING}", EXIT_USAGE)
+    if cfg.topic_map.state_at not in STATE_AT:
+        raise UserError(f"topic_map.state_at={cfg.topic_map.state_at!r}, expected one of {STATE_AT}", EXIT_USAGE)
     if not cfg.inputs:
         raise UserError("no input logs: give PATH... (files or folders)", EXIT_USAGE)
     out = Path(cfg.output_dir)

@@ -11,6 +11,8 @@ The rule (documented in data/README.md):
 3. Sample-and-hold: frame k of stream s takes the latest sample with stamp ``<= t_k``, if it is at
    most ``max_age_s`` old. Otherwise stream s is *missing* at frame k: the frame is dropped
    (``on_missing=drop``) or the episode rejected (``on_missing=reject``). Nothing is zero-filled.
+   With ``topic_map.state_at=camera`` (the default) the state is held at the stamps of the first
+   camera's images used instead of at ``t_k`` (``hold(state_stamps, image_stamps, ...)``).
 4. The raw stamp of the sample used is kept in ``stamp.<stream>``; an event at time t marks the first
    kept frame with ``t_k >= t``.
 

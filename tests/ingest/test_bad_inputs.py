@@ -228,5 +228,9 @@ def test_a_gap_beyond_max_age_drops_frames_or_rejects_the_episode(make_log, run,
     ep = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())["episode_summaries"][0]
     # 6 images missing (1.0 .. 1.167 s): the grid points 1.05 .. 1.18 s hold an image older than 50 ms
     # (the one at ~1.017 s is 50 ms +- jitter away from the last image before the gap)
-    assert ep["missing_per_stream"]["front"] == ep["frames_dropped"] in (5, 6)
+    # (state_at=camera: the first frame's image may predate the first joint state; that frame has no
+    # state at its image's time and is dropped as well)
+    missing = ep["missing_per_stream"]
+    assert missing["front"] in (5, 6) and ep["frames_dropped"] == missing["front"] + missing["state"]
+    assert missing["state"] <= 1
     assert ep["frames_kept"] + ep["frames_dropped"] == ep["frames_grid"]

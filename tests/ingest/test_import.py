@@ -71,14 +71,20 @@ def test_multi_episode_mcap_imports_and_values_follow_the_resampling_rule(make_l
     for e, info in enumerate(infos):
         rows = np.flatnonzero(table["episode_index"] == e)
         assert len(rows) == info.num_frames > 50
-        grid = info.summary["grid_start_s"] + np.arange(len(rows)) / 30  # nothing dropped here
+        # nothing dropped here, except maybe the first frame: its image can predate the first joint
+        # state, so it has no state at its image's time (state_at=camera)
+        first = info.summary["frames_dropped"]
+        assert first == info.summary["missing_per_stream"]["state"] <= 1
+        grid = info.summary["grid_start_s"] + (first + np.arange(len(rows))) / 30
         for k, row in enumerate(rows):
             s = float(table["stamp.state"][row][0])
             _, m = state_msgs[s]
-            # the value is the sample's, the sample is the latest at the grid time, and young enough
+            # the value is the sample's, the sample is the latest at the front image's stamp
+            # (topic_map.state_at=camera), and young enough; the image is the latest at the grid time
+            image_t = float(table["stamp.front"][row][0])
             np.testing.assert_array_equal(table["observation.state"][row], np.float32(m.fields["position"]))
-            assert s <= grid[k] + 1e-9 and grid[k] - s <= cfg.topic_map.state.max_age_s
-            assert not ((all_state_stamps > s + 1e-9) & (all_state_stamps <= grid[k])).any()
+            assert image_t <= grid[k] + 1e-9 and s <= image_t + 1e-9 and image_t - s <= cfg.topic_map.state.max_age_s
+            assert not ((all_state_stamps > s + 1e-9) & (all_state_stamps <= image_t + 1e-9)).any()
         # images: the held JPEG, decoded and resized (JPEG keeps the pattern within a few levels)
         for row in rows[::15]:
             j, _ = cam_msgs[float(table["stamp.front"][row][0])]

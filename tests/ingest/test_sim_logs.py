@@ -54,3 +54,24 @@ def test_sim_mcap_and_bag_of_one_episode_give_identical_frames_matching_the_log(
     by_stamp = {header_stamp_s(m.msg): np.asarray(m.msg.position, np.float32) for m in log.messages}
     for row, stamp in zip(a.frames["observation.state"], a.frames["stamp.state"][:, 0], strict=True):
         np.testing.assert_array_equal(row, by_stamp[float(stamp)])
+
+
+def test_the_state_is_sampled_at_the_reference_cameras_image_stamp(sim_logs, cfg_for):
+    """state_at=camera: the state row is the latest 100 Hz sample at or before the front image's stamp
+    (about one state period older at most, plus stamp jitter); state_at=grid samples it half a frame
+    after the image."""
+    path = sorted(sim_logs.rglob("*.mcap"))[0]
+    at_camera = decode_log(path, cfg_for([path])).episodes[0].frames
+    lag = at_camera["stamp.state"][:, 0] - at_camera["stamp.front"][:, 0]
+    assert (lag <= 1e-9).all() and (lag > -0.02).all() and lag.mean() > -0.008
+    at_grid = decode_log(path, cfg_for([path], "topic_map.state_at=grid")).episodes[0].frames
+    lag_grid = at_grid["stamp.state"][:, 0] - at_grid["stamp.front"][:, 0]
+    assert lag_grid.mean() > 0.008 and lag.mean() < 0.0
+
+
+def test_an_unknown_state_at_is_a_usage_error(sim_logs, cfg_for):
+    from eventvla.cli.common import UserError
+
+    path = sorted(sim_logs.rglob("*.mcap"))[0]
+    with pytest.raises(UserError, match="state_at"):
+        import_logs(cfg_for([path], "topic_map.state_at=image"))
