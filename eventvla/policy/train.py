@@ -21,7 +21,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.variants import PolicyConfig
+
+NORMALIZATION = ("auto", "base", "dataset")
 
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
@@ -72,6 +75,13 @@ class TrainConfig:
             datasets only, video datasets always stream through lerobot).
         max_steps_this_run: Stop after this many steps in this invocation, leaving a checkpoint to
             resume from (time-sliced training on a shared machine); 0 = run to ``steps``.
+        normalization: Whose normalisation statistics the policy trains in. ``dataset``: this
+            dataset's; ``base``: the base checkpoint's (``init_from``; an error when its state or
+            action features differ from the dataset's); ``auto``: the base's when there is a base
+            with matching features, else the dataset's. Replacing a trained base's stats moves every
+            target under it (relative dx = 0 in base units need not be 0 in the demos'), so a
+            fine-tune with the dataset's stats first spends its steps undoing that.
+        augment: Training-time image augmentation (random shifts); inference never augments.
     """
 
     dataset_root: str = "runs/sim/dataset"
@@ -90,6 +100,8 @@ class TrainConfig:
     mixed_precision: str = "no"
     max_steps_this_run: int = 0
     cache_in_memory: bool = True
+    normalization: str = "auto"
+    augment: AugmentSettings = field(default_factory=AugmentSettings)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
@@ -124,6 +136,7 @@ def train(cfg: TrainConfig) -> Path:
     from eventvla.episodes import read_episode_infos
     from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
     from eventvla.policy import adapter
+    from eventvla.policy.augment import ImageAugment
     from eventvla.policy.data import (
         batch_for_policy,
         open_dataset,
@@ -135,6 +148,10 @@ def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.output_dir)
     if is_done(out):
         raise UserError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
+    if cfg.normalization not in NORMALIZATION:
+        raise UserError(f"normalization={cfg.normalization!r}, expected one of {NORMALIZATION}")
+    if cfg.normalization == "base" and not cfg.init_from:
+        raise UserError("normalization=base needs a base checkpoint: set init_from")
     if cfg.lora.enabled and not (cfg.init_from or cfg.policy.pretrained_dir):
         raise UserError("lora.enabled needs a base: set init_from (eventvla checkpoint) or policy.pretrained_dir")
     if cfg.init_from:  # fail before any heavy work when the base is of another variant
@@ -166,10 +183,17 @@ def train(cfg: TrainConfig) -> Path:
             if handle.chunk_size != cfg.policy.chunk_size:
                 raise UserError(f"init_from={cfg.init_from}: chunk_size {handle.chunk_size}, "
                                 f"config policy.chunk_size={cfg.policy.chunk_size}")
-            handle.set_stats(stats)
+            mismatch = _feature_mismatch(handle, features)
+            if cfg.normalization == "base" and mismatch:
+                raise UserError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")
+            use_base = cfg.normalization == "base" or (cfg.normalization == "auto" and not mismatch)
+            if not use_base:
+                handle.set_stats(stats)
+            handle.metadata["normalization"] = "base" if use_base else "dataset"
             handle.metadata["base_checkpoint"] = str(adapter.resolve_checkpoint(cfg.init_from).resolve())
         else:
             handle = adapter.build_policy(cfg.policy, features, stats, seed=cfg.seed, device=device)
+            handle.metadata["normalization"] = "dataset"
     except (adapter.PolicyCheckpointError, ValueError) as err:
         raise UserError(str(err)) from err
     if cfg.lora.enabled:
@@ -188,6 +212,7 @@ def train(cfg: TrainConfig) -> Path:
     if len(loader) == 0:
         raise UserError(f"dataset_root={cfg.dataset_root}: {len(dataset)} frames < batch_size={cfg.batch_size}")
     model, optimizer, loader, scheduler = accelerator.prepare(policy, optimizer, loader, scheduler)
+    augment = ImageAugment(cfg.augment, seed=cfg.seed + accelerator.process_index)
 
     step, seen = 0, set()
     last = _last_checkpoint(out)
@@ -196,7 +221,8 @@ def train(cfg: TrainConfig) -> Path:
         _truncate_metrics(out / METRICS, step)
     run_info = {"dataset_root": str(Path(cfg.dataset_root).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
                 "trainable_parameters": sum(p.numel() for p in params),
-                "total_parameters": handle.num_parameters(), "resumed_from_step": step}
+                "total_parameters": handle.num_parameters(), "resumed_from_step": step,
+                "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px}}
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         save_resolved(cfg, out)
@@ -212,7 +238,7 @@ def train(cfg: TrainConfig) -> Path:
         batches = accelerator.skip_first_batches(loader, skip) if skip else loader
         for raw in batches:
             seen.update(int(e) for e in raw["episode_index"].tolist())
-            batch = handle.preprocess(batch_for_policy(raw, handle.cameras))
+            batch = handle.preprocess(augment(batch_for_policy(raw, handle.cameras), handle.cameras))
             with accelerator.accumulate(model):
                 loss, _ = model(batch)
                 accelerator.backward(loss)
@@ -254,6 +280,17 @@ def train(cfg: TrainConfig) -> Path:
         atomic_write_json(out / "run.json", run_info)
         mark_done(out, {"final": "final", "steps": step, "seed": cfg.seed})
     return final
+
+
+def _feature_mismatch(handle, features: dict) -> str:
+    """Why the base's state/action spaces differ from the dataset's ('' when they match)."""
+    base = handle.metadata.get("features", {})
+    for key in ("observation.state", "action"):
+        want, have = features.get(key, {}), base.get(key, {})
+        if list(want.get("shape", ())) != list(have.get("shape", ())) or want.get("names") != have.get("names"):
+            return (f"has {key} shape {have.get('shape')} names {have.get('names')}, the dataset "
+                    f"{want.get('shape')} names {want.get('names')}")
+    return ""
 
 
 def _seed_everything(seed: int) -> None:

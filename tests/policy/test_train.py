@@ -33,7 +33,7 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     base = tmp_path / "base"
     train(load_config("train_base", TrainConfig, [
         *FAST, f"dataset_root={dataset}", f"output_dir={base}", "steps=8", "save_every=4",
-        "optim.lr=3e-3", "optim.warmup_steps=1"]))
+        "optim.lr=3e-3", "optim.warmup_steps=1", "augment.shift_px=2"]))
     losses = [m["loss"] for m in _metrics(base)]
     assert len(losses) == 8
     assert sum(losses[-2:]) < sum(losses[:2])
@@ -47,6 +47,10 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     assert json.loads((run / "checkpoints" / "last.json").read_text())["step"] == 2
     final = train(load_config("finetune", TrainConfig, args))
     meta = json.loads((final / "eventvla.json").read_text())
+    # the fine-tune trains in the base's normalisation (same state/action spaces): stats kept
+    assert meta["normalization"] == "base" and meta["training"]["normalization"] == "base"
+    assert (final / "stats.json").read_text() == (base / "final" / "stats.json").read_text()
+    assert json.loads((base / "final" / "eventvla.json").read_text())["training"]["augment"] == {"shift_px": 2}
     assert meta["training"]["resumed_from_step"] == 2
     assert [m["step"] for m in _metrics(run)] == [1, 2, 3, 4]
     assert meta["kind"] == "lora" and (final / "adapter_model.safetensors").is_file()
@@ -129,3 +133,34 @@ def test_pi05_variant_builds_on_meta_with_lora():
     assert 3.5e9 < total < 4.5e9
     assert 1e6 < trainable < 0.02 * total
     assert handle.feature_shape == (2, 256, 2048)
+
+
+def test_finetune_with_dataset_normalization_replaces_the_base_stats(dataset, tmp_path):
+    base = tmp_path / "base"
+    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_root={dataset}", f"output_dir={base}",
+                                                  "steps=1", "save_every=1", "episodes=all"]))
+    run = tmp_path / "ft"
+    final = train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", f"init_from={base}",
+                                                        f"output_dir={run}", "steps=1", "save_every=1",
+                                                        "normalization=dataset"]))
+    assert json.loads((final / "eventvla.json").read_text())["normalization"] == "dataset"
+    # static episodes only vs the base's all episodes: other quantiles
+    assert (final / "stats.json").read_text() != (base / "final" / "stats.json").read_text()
+
+
+def test_random_shift_moves_content_and_is_training_only():
+    from eventvla.policy.augment import AugmentSettings, ImageAugment, random_shift
+
+    img = torch.zeros(6, 3, 16, 16)
+    img[:, :, 8, 8] = 1.0
+    out = random_shift(img, 3, torch.Generator().manual_seed(0))
+    assert out.shape == img.shape
+    where = [tuple(torch.nonzero(o[0] == 1.0)[0].tolist()) for o in out]
+    assert all(abs(y - 8) <= 3 and abs(x - 8) <= 3 for y, x in where) and len(set(where)) > 1
+    flat = torch.full((2, 3, 8, 8), 0.25)
+    assert torch.equal(random_shift(flat, 2, torch.Generator()), flat)  # replicate padding: no black borders
+    off = ImageAugment(AugmentSettings(shift_px=0))
+    batch = {"cam": img, "task": ["x"] * 6}
+    assert off(batch, ("cam",)) is batch  # off: the batch passes untouched
+    with pytest.raises(ValueError, match="shift_px"):
+        ImageAugment(AugmentSettings(shift_px=-1))
