@@ -35,6 +35,7 @@ TOPICS = {
     "/teleop/command": JOINTS,
     "/episode/info": STRING,
     "/sim/perturbation": STRING,
+    "/teleop/dart_offset": JOINTS,  # only in DART recordings (RecordConfig.dart)
 }
 
 
@@ -106,8 +107,9 @@ def write_bag(path: Path | str, messages: list[Message]) -> Path:
     store = get_typestore(Stores.ROS1_NOETIC)
     types = store.types
     with atomic_path(path) as tmp, Writer(tmp) as writer:
+        present = {m.topic for m in messages}
         conns = {topic: writer.add_connection(topic, kind, typestore=store, callerid="/eventvla_sim")
-                 for topic, kind in TOPICS.items()}
+                 for topic, kind in TOPICS.items() if topic in present}
         seq: dict[str, int] = {}
         for msg in sorted(messages, key=lambda m: m.log_ns):
             kind = TOPICS[msg.topic]

@@ -39,6 +39,26 @@ class EpisodeCounts:
 
 
 @dataclass(frozen=True)
+class DartNoise:
+    """DART-style recording (Laskey et al. 2017): the world executes the operator's command plus a
+    smooth random offset while the log's command topic carries the operator's clean command.
+
+    The operator plans from its own command, not from where the robot is pushed, so every frame
+    shows the robot a little off the clean path with the action that leads back to it: the
+    demonstrations contain recoveries. The offset is recorded on its own topic
+    (``/teleop/dart_offset``, JointState ``x y z gripper``, gripper always 0), so a log says what
+    the robot really executed (command + offset).
+
+    Attributes:
+        sigma_m: Standard deviation of the xyz offset (m); 0 = off.
+        tau_s: Correlation time of the offset (s; an Ornstein-Uhlenbeck process at the control rate).
+    """
+
+    sigma_m: float = 0.0
+    tau_s: float = 0.4
+
+
+@dataclass(frozen=True)
 class RecordConfig:
     """What ``eventvla sim record`` records.
 
@@ -55,6 +75,7 @@ class RecordConfig:
         reaction_delay_s: The scripted operator's reaction delay.
         time_limit_s: Longest episode (s of sim time).
         stamp_jitter_ms: Standard deviation of the header stamp jitter (clipped at 3 sigma).
+        dart: DART-style corrective noise (off by default): see :class:`DartNoise`.
         workers: Worker processes (1 records in this process).
         start_method: ``spawn`` or ``forkserver`` (MuJoCo/EGL state must not be forked).
     """
@@ -71,6 +92,7 @@ class RecordConfig:
     reaction_delay_s: float = 0.3
     time_limit_s: float = 12.0
     stamp_jitter_ms: float = 2.0
+    dart: DartNoise = field(default_factory=lambda: DartNoise())
     workers: int = 2
     start_method: str = "spawn"
 
@@ -103,10 +125,15 @@ def validate(cfg: RecordConfig) -> None:
               ("workers", cfg.workers >= 1, ">= 1"),
               ("episodes", min(cfg.episodes.static, cfg.episodes.dynamic) >= 0, ">= 0 per condition"),
               ("start_method", cfg.start_method in ("spawn", "forkserver"), "spawn or forkserver"),
-              ("reaction_delay_s", cfg.reaction_delay_s >= 0, ">= 0")]
+              ("reaction_delay_s", cfg.reaction_delay_s >= 0, ">= 0"),
+              ("dart.sigma_m", 0 <= cfg.dart.sigma_m <= 0.05, "0..0.05 m"),
+              ("dart.tau_s", cfg.dart.tau_s > 0, "> 0 s")]
     for key, ok, expected in checks:
         if not ok:
-            raise ValueError(f"config key '{key}': {getattr(cfg, key)!r}, expected {expected}")
+            value = cfg
+            for part in key.split("."):
+                value = getattr(value, part)
+            raise ValueError(f"config key '{key}': {value!r}, expected {expected}")
 
 
 def extensions(fmt: str) -> tuple[str, ...]:
@@ -165,6 +192,9 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     info["instruction"] = obs.instruction
     msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
     n_events, last_cmd = 0, None
+    dart_rng = np.random.default_rng([job.seed, 15485863])  # the DART offset only
+    keep = float(np.exp(-1.0 / (30.0 * cfg.dart.tau_s)))
+    offset = np.zeros(3)
     while True:
         for cam, img in obs.images.items():
             msgs.append(Message(f"/camera/{cam}/compressed", ns(obs.t), ns(obs.t) + _jitter(rng, cfg.stamp_jitter_ms),
@@ -180,7 +210,12 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
         cmd_vel = np.zeros(4) if last_cmd is None else (action - last_cmd) * 30.0
         msgs.append(joints("/teleop/command", obs.t, action, cmd_vel))
         last_cmd = action
-        obs = world.step(action)
+        executed = action
+        if cfg.dart.sigma_m > 0:
+            offset = keep * offset + np.sqrt(1 - keep**2) * cfg.dart.sigma_m * dart_rng.standard_normal(3)
+            msgs.append(joints("/teleop/dart_offset", obs.t, [*offset, 0.0], np.zeros(4)))
+            executed = np.array([*(action[:3] + offset), action[3]], np.float32)
+        obs = world.step(executed)
     summary = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
                "duration_s": round(world.t, 4), "stages": world.stages(), "stage_times": world.stage_times(),
                "obstacle_contact": world.obstacle_contact,
@@ -225,7 +260,8 @@ def record_job(cfg: RecordConfig, job: Job) -> dict:
 def _outcome(summary: dict, cfg: RecordConfig) -> dict[str, str]:
     return {"stages": json.dumps(summary["stages"], sort_keys=True), "duration_s": str(summary["duration_s"]),
             "perturbations": str(len(summary["perturbations"])), "image_size": str(cfg.image_size),
-            "layout": cfg.layout, "reaction_delay_s": str(cfg.reaction_delay_s)}
+            "layout": cfg.layout, "reaction_delay_s": str(cfg.reaction_delay_s),
+            "dart_sigma_m": str(cfg.dart.sigma_m), "dart_tau_s": str(cfg.dart.tau_s)}
 
 
 def _summary_from_file(job: Job, fmt: str) -> dict:

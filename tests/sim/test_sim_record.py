@@ -18,7 +18,7 @@ TOPICS = {
     "/teleop/command": "sensor_msgs/msg/JointState",
     "/episode/info": "std_msgs/msg/String",
     "/sim/perturbation": "std_msgs/msg/String",
-}
+}  # (+ /teleop/dart_offset in DART recordings)
 
 
 def _cfg(tmp_path, **kw):
@@ -138,3 +138,24 @@ def test_a_truncated_bag_is_not_complete(recorded, tmp_path):
     cut = tmp_path / "cut.bag"
     cut.write_bytes(data[: len(data) * 2 // 3])
     assert is_complete(str(stem) + ".bag") and not is_complete(cut)
+
+
+def test_dart_recording_logs_the_clean_command_and_the_offset_on_its_own_topic(tmp_path):
+    """DART: the world executes command + offset, the command topic keeps the operator's clean command.
+    The operator plans from its own command, so until a phase change reads the (displaced) state, the
+    commands equal those of the same seed recorded without noise, while the robot's joints do not."""
+    from eventvla.sim.record import DartNoise
+
+    kw = dict(condition="static", episodes=EpisodeCounts(static=1, dynamic=0), format="mcap", time_limit_s=2.0)
+    record(_cfg(tmp_path / "clean", **kw))
+    record(_cfg(tmp_path / "dart", dart=DartNoise(sigma_m=0.01), **kw))
+    clean = _read_any(tmp_path / "clean" / "logs" / "pick_place" / "static" / "ep000000.mcap")[1]
+    types, dart = _read_any(tmp_path / "dart" / "logs" / "pick_place" / "static" / "ep000000.mcap")
+    assert types["/teleop/dart_offset"] == "sensor_msgs/msg/JointState" and "/teleop/dart_offset" not in clean
+    offsets = np.array([m.position for _, m in dart["/teleop/dart_offset"]])
+    assert len(offsets) == len(dart["/teleop/command"]) and (offsets[:, 3] == 0).all()
+    assert 0.002 < np.abs(offsets[:, :3]).mean() < 0.02
+    cmd = {k: np.array([m.position for _, m in v["/teleop/command"]])[:20] for k, v in (("c", clean), ("d", dart))}
+    np.testing.assert_array_equal(cmd["c"], cmd["d"])  # the labels stay the operator's
+    joints = {k: np.array([m.position for _, m in v["/joint_states"]])[:60] for k, v in (("c", clean), ("d", dart))}
+    assert np.abs(joints["c"][:, :3] - joints["d"][:, :3]).max() > 0.002  # the robot was pushed off the path
