@@ -1,5 +1,6 @@
 # eventvla finetune: LoRA on the base checkpoint, static episodes of the dataset only (the sidecar's
-# condition), normalisation from this dataset's stats. The policy group (last) wins over this file.
+# condition), in the base's normalisation (normalization=auto: the spaces match). The policy group
+# (last) wins over this file.
 defaults:
   - _schema
   - _self_
@@ -12,6 +13,8 @@ heldout_episodes: 0
 steps: 1000
 batch_size: 32
 save_every: 250
+augment:
+  shift_px: 4
 optim:
   lr: 1.0e-3
   warmup_steps: 100

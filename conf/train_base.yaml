@@ -7,9 +7,11 @@ defaults:
 dataset_root: runs/sim/base_corpus
 output_dir: runs/sim/base
 episodes: static
-steps: 3000
+steps: 5000
 batch_size: 32
 save_every: 500
+augment:
+  shift_px: 4        # random shifts of up to 4 px (of 64): layouts, not pixels, must matter
 optim:
   lr: 1.0e-3
   warmup_steps: 200

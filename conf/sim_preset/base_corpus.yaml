@@ -10,3 +10,8 @@ image_size: 96
 episodes:
   static: 200
   dynamic: 0
+# DART-style corrective noise: the world executes command + a smooth 1 cm offset while the log keeps
+# the clean command, so the corpus shows recoveries (teleop success stays 10/10 per task at 1.5 cm).
+dart:
+  sigma_m: 0.01
+  tau_s: 0.4

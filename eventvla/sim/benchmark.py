@@ -58,7 +58,8 @@ class BenchmarkConfig:
         chunk_source: ``policy`` (the fine-tuned policy) or ``expert`` (the scripted teleoperator
             plans each chunk from the scene at the request; see ``eventvla.sim.expert``).
         trials: Trials per (method, setting) (the paper: 20); trial i uses seed ``seed + i``.
-        seed: First trial seed.
+        seed: First trial seed; the default 1000 is held out from the recorder's demonstration seeds
+            (0 up) and the base corpus' (100000 up).
         time_limit_s: Episode time limit (sim seconds).
         delay_steps: Simulated inference delay d for every method (None: each method's own).
         workers: Worker processes (1: in this process).
@@ -80,7 +81,7 @@ class BenchmarkConfig:
     settings: list[str] = field(default_factory=lambda: list(SETTINGS))
     chunk_source: str = "policy"
     trials: int = 20
-    seed: int = 0
+    seed: int = 1000
     time_limit_s: float = 12.0
     delay_steps: int | None = None
     workers: int = 2

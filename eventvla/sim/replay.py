@@ -101,7 +101,8 @@ class ReplayConfig:
         chunk_source: ``policy`` (the fine-tuned policy) or ``expert`` (the scripted teleoperator
             plans each chunk from the scene at the request; isolates the scheduler from the policy).
         trials: Number of trials; trial i uses world and flow-noise seed ``seed + i``.
-        seed: First trial seed (the same seeds give every method the same layouts).
+        seed: First trial seed (the same seeds give every method the same layouts). The default 1000
+            is held out from the recorder's demonstration seeds (0 up) and the base corpus' (100000 up).
         time_limit_s: Episode time limit (sim seconds); the world also stops after success.
         delay_steps: Simulated inference delay d in control steps; None = the method's own (bundle's
             d; RTC's preset 8).
@@ -122,7 +123,7 @@ class ReplayConfig:
     setting: str = "dynamic_obstacle"
     chunk_source: str = "policy"
     trials: int = 5
-    seed: int = 0
+    seed: int = 1000
     time_limit_s: float = 12.0
     delay_steps: int | None = None
     device: str = "cpu"

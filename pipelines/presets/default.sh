@@ -3,9 +3,9 @@
 BASE_RECORD=(sim_preset=base_corpus)
 RECORD=(sim_preset=default)
 IMPORT=(use_videos=false)  # PNG frames: training decodes them far faster than AV1 video on a CPU
-TRAIN_BASE=(steps=3000)
+TRAIN_BASE=()  # conf/train_base.yaml: 5000 steps, 4 px shifts, on the DART base corpus
 FINETUNE=(steps=600 save_every=200)
 EVENTS=(batch_size=32)
 DECODER=(steps=2000)
 CALIBRATE=()
-BENCHMARK=(trials=10 video.enabled=true video.trials=1)  # one rollout video per method and setting
+BENCHMARK=(trials=20 video.enabled=true video.trials=1)  # one rollout video per method and setting
