@@ -145,8 +145,11 @@ def build_report(cfg: ReportConfig) -> Path:
         parts.append(_table(rows))
     parts.append(_markdown_tables(run / "calibration") + _figures(run / "calibration", out.parent))
 
-    parts.append("## Closed-loop benchmark (simulated time)\n\n")
+    parts.append("## Closed-loop benchmark (simulated time, the policy's chunks)\n\n")
     parts.append(_markdown_tables(run / "benchmark") + _figures(run / "benchmark", out.parent))
+    if (run / "benchmark_expert").is_dir():
+        parts.append("## Closed-loop benchmark with the expert's chunks (the scheduler alone)\n\n")
+        parts.append(_markdown_tables(run / "benchmark_expert") + _figures(run / "benchmark_expert", out.parent))
     videos = [v for d in ("replay", "benchmark") if (run / d).is_dir() for v in sorted((run / d).rglob("*.mp4"))]
     parts.append("".join(f"- rollout video: [{v.name}]({_rel(v, out.parent)})\n" for v in videos[:6]) or "")
     return atomic_write_text(out, "\n".join(parts))

@@ -64,5 +64,8 @@ stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$RUN/finetune/final" 
   thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
 stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCHMARK[@]}" bundle_dir="$RUN/bundle" \
   policy_dir="$RUN/finetune/final" output_dir="$RUN/benchmark"
+# The same comparison with the scripted expert answering every request: the scheduler without the policy.
+stage benchmark-expert "$RUN/benchmark_expert/_SUCCESS" $EV benchmark "${BENCHMARK_EXPERT[@]}" chunk_source=expert \
+  bundle_dir="$RUN/bundle" policy_dir="$RUN/finetune/final" output_dir="$RUN/benchmark_expert"
 # The report is cheap and always rebuilt from whatever the stages left.
 $EV report run_dir="$RUN"

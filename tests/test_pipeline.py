@@ -8,7 +8,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("base-record", "base-import", "train-base", "record", "import", "finetune", "build-events",
-          "train-decoder", "calibrate", "export", "benchmark")
+          "train-decoder", "calibrate", "export", "benchmark", "benchmark-expert")
 
 
 def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_path):
@@ -20,14 +20,18 @@ def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_pat
     timed = [line.split("\t")[0] for line in (run / "timings.tsv").read_text().splitlines()]
     assert timed == list(STAGES)
     for marker in ("dataset/_SUCCESS", "finetune/_SUCCESS", "events/_SUCCESS", "decoder/_SUCCESS",
-                   "calibration/_SUCCESS", "bundle/_SUCCESS", "benchmark/_SUCCESS", "thresholds.json"):
+                   "calibration/_SUCCESS", "bundle/_SUCCESS", "benchmark/_SUCCESS", "benchmark_expert/_SUCCESS",
+                   "thresholds.json"):
         assert (run / marker).exists(), marker
     report = (run / "report.md").read_text()
     for section in ("Stage wall times", "Import", "Event decoder", "Thresholds", "Closed-loop benchmark"):
         assert section in report
     assert "| train-decoder |" in report
     results = json.loads((run / "benchmark" / "results.json").read_text())
-    assert set(results["cells"]) == {"sync", "gap5", "event"}
+    assert set(results["cells"]) == {"sync", "gap5", "event"} and results["chunk_source"] == "policy"
+    expert = json.loads((run / "benchmark_expert" / "results.json").read_text())
+    assert expert["chunk_source"] == "expert" and set(expert["cells"]) == {"gap45", "event_oracle"}
+    assert "with the expert's chunks" in report
     thresholds = json.loads((run / "thresholds.json").read_text())
     assert set(thresholds["tasks"]) == {"pick_place", "moving_target"}
 

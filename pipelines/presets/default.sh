@@ -9,3 +9,4 @@ EVENTS=(batch_size=32)
 DECODER=(steps=2000)
 CALIBRATE=()
 BENCHMARK=(trials=20 video.enabled=true video.trials=1)  # one rollout video per method and setting
+BENCHMARK_EXPERT=(trials=10)
