@@ -69,7 +69,9 @@ class BenchmarkConfig:
             (see ``ReplayConfig.render_size``); 0 = render at the bundle's size.
         video: Optional mp4s (the first ``video.trials`` trials of each cell).
         horizon_setting: Setting of the execution-horizon plot (one trial per method).
-        horizon_trial: Trial of the execution-horizon plot.
+        horizon_trial: Trial of the execution-horizon plot; -1 (default) = the first trial in which
+            the event method (else any method) saw a perturbation and triggered on it, so the plot
+            shows what the method does about one.
         overwrite: Recompute every trial.
     """
 
@@ -90,7 +92,7 @@ class BenchmarkConfig:
     render_size: int = 128
     video: VideoOptions = field(default_factory=VideoOptions)
     horizon_setting: str = "dynamic_obstacle"
-    horizon_trial: int = 0
+    horizon_trial: int = -1
     overwrite: bool = False
 
 
@@ -300,6 +302,19 @@ def _jobs(cfg: BenchmarkConfig) -> Iterator[TrialJob]:
                 yield TrialJob(method, setting, trial)
 
 
+def _telling_trial(by_cell: dict[tuple[str, str], list[dict]], cfg: BenchmarkConfig) -> int:
+    """The first trial of ``horizon_setting`` with a perturbation and an event (event methods first)."""
+    order = [m for m in ("event", "event_oracle") if m in cfg.methods] + list(cfg.methods)
+    for method in order:
+        for rec in by_cell.get((method, cfg.horizon_setting), []):
+            if rec["perturbations"] and rec["accounting"]["causes"].get("event", 0):
+                return int(rec["trial"])
+    for rec in by_cell.get((order[0], cfg.horizon_setting), []):
+        if rec["perturbations"]:
+            return int(rec["trial"])
+    return 0
+
+
 def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     """``eventvla benchmark``: runs the missing trials and writes tables, figures and ``results.json``.
 
@@ -340,7 +355,8 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     atomic_write_json(out / "results.json", results)
     figures.aggregate_bars(cells, list(cfg.methods), list(cfg.settings), out / "figures" / "aggregate.png",
                            chunk_source=cfg.chunk_source)
-    horizon = {m: by_cell[(m, cfg.horizon_setting)][min(cfg.horizon_trial, cfg.trials - 1)]
+    trial = cfg.horizon_trial if cfg.horizon_trial >= 0 else _telling_trial(by_cell, cfg)
+    horizon = {m: by_cell[(m, cfg.horizon_setting)][min(trial, cfg.trials - 1)]
                for m in cfg.methods if (m, cfg.horizon_setting) in by_cell}
     if horizon:
         figures.execution_horizon(horizon, out / "figures" / "execution_horizon.png", chunk_source=cfg.chunk_source)

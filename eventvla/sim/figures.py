@@ -93,8 +93,17 @@ def execution_horizon(records: dict[str, dict], path: Path | str, chunk_source: 
         ax.set_ylabel(method_label(method, chunk_source), rotation=0, ha="right", va="center", fontsize=7)
         ax.set_ylim(0, max([rec["scheduler"]["horizon"], *ys]) + 2)
         ax.tick_params(labelsize=7)
-    axes[-1, 0].set_xlabel("time (s); bar = one chunk from its arrival to the next (height: actions executed); "
-                           "red = event-triggered, grey = gap, orange line = perturbation", fontsize=7)
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    causes = {c["cause"] for rec in records.values() for c in rec["chunks"]}
+    handles = [Patch(color=CAUSE_COLOURS[c], label=f"{c}-started chunk") for c in ("initial", "gap", "event")
+               if c in causes]
+    if any(rec["perturbations"] for rec in records.values()):
+        handles.append(Line2D([], [], color="#FF9F1C", label="perturbation"))
+    axes[0, 0].legend(handles=handles, fontsize=6, loc="upper right", ncol=len(handles))
+    axes[-1, 0].set_xlabel("time (s); bar = one chunk from its arrival to the next (height: actions executed)",
+                           fontsize=7)
     first = next(iter(records.values()))
     fig.suptitle(f"Executed actions per chunk ({first['setting']}, trial {first['trial']}, {chunk_source} chunks)",
                  fontsize=9)

@@ -378,6 +378,18 @@ def _strip(record: dict, tick: int, width: int, height: int) -> np.ndarray:
         cv2.polylines(strip, [np.array(pts, np.int32)], False, (80, 200, 255), 1, cv2.LINE_AA)
     cv2.putText(strip, f"{record['method']} t={tick / record['scheduler']['control_hz']:.1f}s", (3, 11),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.35, (230, 230, 230), 1, cv2.LINE_AA)
+    # legend under the title: what each colour is
+    labels = [("score", (80, 200, 255)), ("threshold", (240, 220, 60)), ("event start", (230, 40, 40)),
+              ("gap start", (120, 120, 120)), ("perturbation", (255, 150, 0))]
+    if thr is None:
+        labels = [lb for lb in labels if lb[0] not in ("score", "threshold", "event start")]
+    x = 3
+    for text, colour in labels:
+        (w, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.28, 1)
+        if x + w > width - 2:
+            break
+        cv2.putText(strip, text, (x, 21), cv2.FONT_HERSHEY_SIMPLEX, 0.28, colour, 1, cv2.LINE_AA)
+        x += w + 6
     return strip
 
 

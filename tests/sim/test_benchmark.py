@@ -92,3 +92,18 @@ def test_benchmark_refuses_an_uncalibrated_task_before_running(run_dir, tmp_path
     with pytest.raises(ValueError, match=r"no event threshold for task\(s\) \['moving_target'\]"):
         benchmark(tiny(run_dir, tmp_path / "b", bundle_dir=str(bundle), settings=["moving_target"]))
     assert not (tmp_path / "b" / "trials").exists()
+
+
+def test_execution_horizon_plot_picks_a_trial_where_the_method_met_a_perturbation():
+    from eventvla.sim.benchmark import _telling_trial
+
+    def rec(trial, perturbed, events):
+        return {"trial": trial, "perturbations": [{"t": 1.0}] if perturbed else [],
+                "accounting": {"causes": {"gap": 3, **({"event": events} if events else {})}}}
+
+    cfg = BenchmarkConfig(methods=["gap5", "event"], settings=["dynamic_obstacle"], trials=3)
+    cells = {("event", "dynamic_obstacle"): [rec(0, False, 0), rec(1, True, 0), rec(2, True, 2)],
+             ("gap5", "dynamic_obstacle"): [rec(0, True, 0), rec(1, True, 0), rec(2, True, 0)]}
+    assert _telling_trial(cells, cfg) == 2
+    cells[("event", "dynamic_obstacle")][2] = rec(2, True, 0)
+    assert _telling_trial(cells, cfg) == 1  # no event anywhere: the first perturbed trial
