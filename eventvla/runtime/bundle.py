@@ -128,9 +128,20 @@ class VisionModule(nn.Module):
         self.res_h, self.res_w = int(resolution[0]), int(resolution[1])
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
+        expected = "(B, " + str(self.n_cams) + ", 3, " + str(self.image_h) + ", " + str(self.image_w) + ")"
         if images.dim() != 5 or images.shape[1] != self.n_cams or images.shape[2] != 3 \
                 or images.shape[3] != self.image_h or images.shape[4] != self.image_w:
-            raise ValueError("vision: expected images (B, n_cams, 3, h, w) as recorded in bundle.json")
+            raise ValueError("estimator images: got shape " + str(list(images.shape)) + ", expected " + expected
+                             + " (batch, cameras in bundle.json order, RGB, height, width)")
+        if not images.is_floating_point():
+            kind = "uint8" if images.dtype == torch.uint8 else "an integer or bool dtype"
+            raise ValueError("estimator images: got dtype " + kind + ", expected float in [0, 1] "
+                             "(divide uint8 images by 255)")
+        if images.numel() > 0:
+            lo, hi = float(images.min()), float(images.max())
+            if lo < -1e-3 or hi > 1.0 + 1e-3:
+                raise ValueError("estimator images: values in [" + str(lo) + ", " + str(hi) + "], expected [0, 1] "
+                                 "(uint8 images divided by 255)")
         b = images.shape[0]
         x = images.float().reshape(b * self.n_cams, 3, self.image_h, self.image_w)
         if self.image_h != self.res_h or self.image_w != self.res_w:

@@ -96,10 +96,17 @@ def test_bundle_scores_match_python_modules_in_a_torch_only_process(run_dir, tmp
     assert expected.abs().max() > 0  # a real score, not a constant zero
 
 
-def test_wrong_image_shape_fails_clearly(run_dir):
-    bundle = load_bundle(run_dir / "bundle")
-    with pytest.raises(Exception, match="bundle.json"):
-        bundle.estimator.encode(torch.rand(1, 2, 3, 32, 32))
+def test_wrong_image_shape_dtype_range_or_camera_count_fails_naming_value_and_expectation(run_dir):
+    est = load_bundle(run_dir / "bundle").estimator
+    with pytest.raises(Exception, match=r"got shape \[1, 2, 3, 32, 32\], expected \(B, 2, 3, 64, 64\)"):
+        est.encode(torch.rand(1, 2, 3, 32, 32))
+    with pytest.raises(Exception, match=r"got shape \[1, 1, 3, 64, 64\], expected \(B, 2, 3, 64, 64\)"):
+        est.encode(torch.rand(1, 1, 3, 64, 64))  # one camera of two
+    with pytest.raises(Exception, match="got dtype uint8, expected float in \\[0, 1\\]"):
+        est.score_images(torch.zeros(1, 2, 3, 64, 64, dtype=torch.uint8), torch.zeros(1, 2, 3, 64, 64, dtype=torch.uint8))
+    with pytest.raises(Exception, match=r"values in \[0\.?0?, 255\.?0?\], expected \[0, 1\]"):
+        est.encode(torch.full((1, 2, 3, 64, 64), 255.0).index_fill_(4, torch.tensor([0]), 0.0))
+    assert est.encode(torch.rand(1, 2, 3, 64, 64)).shape[:2] == (1, 2)  # right input still works
 
 
 def test_load_refuses_other_version_missing_parts_and_modified_files(run_dir, tmp_path):
