@@ -13,8 +13,6 @@ heldout_episodes: 0
 steps: 1000
 batch_size: 32
 save_every: 250
-augment:
-  shift_px: 4
 optim:
   lr: 1.0e-3
   warmup_steps: 100

@@ -10,8 +10,9 @@ episodes: static
 steps: 5000
 batch_size: 32
 save_every: 500
-augment:
-  shift_px: 4        # random shifts of up to 4 px (of 64): layouts, not pixels, must matter
+# augment.shift_px stays 0: 4 px shifts (of 64) made the base miss the cube by 55-112 mm at its
+# closest (10-26 mm without), seeds 1000-1005: with a fixed front camera the pixel position is the
+# cube's position.
 optim:
   lr: 1.0e-3
   warmup_steps: 200
