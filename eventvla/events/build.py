@@ -254,9 +254,9 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
         return json.loads((out / "manifest.json").read_text())
     _open_output(cfg, out, fingerprint, world)
 
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from eventvla.lerobot_datasets import lerobot_dataset
 
-    dataset = LeRobotDataset(cfg.repo_id, root=root)
+    dataset = lerobot_dataset(cfg.repo_id, root=root)
     missing_cams = [c for c in policy.cameras if c not in dataset.meta.features]
     if missing_cams:
         raise BuildEventsError(f"{root}: the policy's cameras {missing_cams} are not dataset features")

@@ -120,10 +120,9 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
 
 
 def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport) -> None:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from eventvla.config import save_resolved, to_dict
     from eventvla.io import atomic_write_json, mark_done
+    from eventvla.lerobot_datasets import create_lerobot_dataset
     from eventvla.provenance import git_commit, versions
 
     tmp.rmdir()  # LeRobot creates its root itself; the name stays reserved for atomic_dir's rename
@@ -131,9 +130,9 @@ def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport)
     for result in _decoded(logs, cfg):
         for ep in _account(report, result, first_index=len(infos)):
             if dataset is None:
-                dataset = LeRobotDataset.create(cfg.repo_id, cfg.topic_map.fps, features(cfg, result.names),
-                                                root=tmp, robot_type=cfg.topic_map.robot_type,
-                                                use_videos=cfg.use_videos)
+                dataset = create_lerobot_dataset(cfg.repo_id, cfg.topic_map.fps, features(cfg, result.names),
+                                                 root=tmp, robot_type=cfg.topic_map.robot_type,
+                                                 use_videos=cfg.use_videos)
             _add_episode(dataset, ep)
             infos.append(_info(len(infos), ep))
     if dataset is None:

@@ -76,15 +76,15 @@ def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, 
 
     Frames near an episode's end get chunks padded with the last action (``action_is_pad`` marks them).
     """
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from eventvla.lerobot_datasets import lerobot_dataset
 
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"{root}/meta/info.json: missing; expected a LeRobot v3 dataset directory")
-    probe = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=episodes[:1] if episodes else None)
+    probe = lerobot_dataset(repo_id=f"local/{root.name}", root=root, episodes=episodes[:1] if episodes else None)
     fps = probe.meta.fps
     delta = {ACTION: [i / fps for i in range(chunk_size)]} if with_chunks else None
-    dataset = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=episodes, delta_timestamps=delta)
+    dataset = lerobot_dataset(repo_id=f"local/{root.name}", root=root, episodes=episodes, delta_timestamps=delta)
     has_video = any(ft["dtype"] == "video" for ft in dataset.meta.features.values())
     if in_memory and with_chunks and not has_video:
         from eventvla.policy.memory import InMemoryChunks

@@ -43,7 +43,7 @@ def make_synthetic_dataset(root: Path | str, n_static: int, n_dynamic: int, fram
                            image_size: int = 64, seed: int = 0, speed_per_frame: float = 0.02,
                            reaction_frames: int = 6) -> Path:
     """Writes a LeRobot v3 dataset (images, not videos) plus the eventvla sidecar; returns ``root``."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from eventvla.lerobot_datasets import create_lerobot_dataset
 
     root = Path(root)
     features = {
@@ -55,8 +55,8 @@ def make_synthetic_dataset(root: Path | str, n_static: int, n_dynamic: int, fram
         "action": {"dtype": "float32", "shape": (4,), "names": NAMES},
         "event.perturbation": {"dtype": "int8", "shape": (1,), "names": None},
     }
-    ds = LeRobotDataset.create(repo_id=f"local/{root.name}", fps=fps, features=features, root=root,
-                               robot_type="gantry", use_videos=False)
+    ds = create_lerobot_dataset(repo_id=f"local/{root.name}", fps=fps, features=features, root=root,
+                                robot_type="gantry", use_videos=False)
     rng = np.random.default_rng(seed)
     infos = []
     for ep in range(n_static + n_dynamic):

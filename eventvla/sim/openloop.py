@@ -101,10 +101,9 @@ def score_episode(bundle: Any, frames: list[Any], actions: np.ndarray, threshold
 
 
 def _load_episode(dataset_root: Path, episode: int | None) -> tuple[list[dict], np.ndarray, Any, float]:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from eventvla.episodes import read_episode_infos
     from eventvla.events.build import episode_actions, episode_ranges
+    from eventvla.lerobot_datasets import lerobot_dataset
 
     infos = {e.episode_index: e for e in read_episode_infos(dataset_root)}
     if episode is None:
@@ -114,7 +113,7 @@ def _load_episode(dataset_root: Path, episode: int | None) -> tuple[list[dict], 
         episode = dynamic[0]
     if episode not in infos:
         raise ValueError(f"config key 'episode': {episode} is not in {dataset_root} (episodes {sorted(infos)})")
-    dataset = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root)
+    dataset = lerobot_dataset(f"local/{dataset_root.name}", root=dataset_root)
     start, stop = episode_ranges(dataset)[episode]
     frames = [dataset[i] for i in range(start, stop)]
     return frames, episode_actions(dataset, start, stop), infos[episode], float(dataset.fps)

@@ -75,3 +75,21 @@ def test_an_unknown_state_at_is_a_usage_error(sim_logs, cfg_for):
     path = sorted(sim_logs.rglob("*.mcap"))[0]
     with pytest.raises(UserError, match="state_at"):
         import_logs(cfg_for([path], "topic_map.state_at=image"))
+
+
+def test_a_normal_import_prints_one_result_line_and_no_traceback(sim_logs, tmp_path):
+    """The CLI in a subprocess, as a user runs it: no torchcodec loading traceback (the video backend is
+    pinned without importing it where FFmpeg is missing), no per-episode "Map" bars, the result line."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = Path(sys.executable).with_name("eventvla")
+    res = subprocess.run([str(exe), "import-logs", str(sim_logs), "--output", str(tmp_path / "ds"), "use_videos=false",
+                          "workers=1"], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    assert res.returncode == 0, res.stderr[-2000:]
+    for noise in ("Traceback", "libtorchcodec", "Map:"):
+        assert noise not in res.stderr and noise not in res.stdout, noise
+    assert res.stdout.strip().splitlines()[-1].startswith("imported 2 episode(s)")
