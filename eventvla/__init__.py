@@ -6,3 +6,9 @@ Data flows one way through the packages:
 """
 
 __version__ = "0.1.0"
+
+import warnings as _warnings
+
+# lerobot 0.6 pins transformers < 5.6; PEFT warns about that on import in every policy command, which
+# says nothing about the user's run (stack notes: harmless). Only that one message is filtered.
+_warnings.filterwarnings("ignore", message="Support for Transformers < 5.6 is deprecated", category=FutureWarning)

@@ -22,6 +22,7 @@ import contextlib
 import copy
 import dataclasses
 import json
+import logging
 import shutil
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -49,6 +50,17 @@ from torch.nn import functional as F  # noqa: N812
 from eventvla.io import atomic_write_json
 from eventvla.policy.tokenizer import shipped_tokenizer_dir
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
+
+
+# transformers' note that pi05's PaliGemma config carries loss_type=None says nothing about the
+# user's run (pi05 computes its own flow-matching loss); PEFT's version notice is filtered in
+# eventvla/__init__.py, before lerobot imports peft.
+class _DropUnusedLossTypeNote(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "was set in the config but it is unrecognized" not in record.getMessage()
+
+
+logging.getLogger("transformers.modeling_utils").addFilter(_DropUnusedLossTypeNote())
 
 METADATA_FILE = "eventvla.json"
 STATS_FILE = "stats.json"

@@ -92,6 +92,8 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     line = [ln for ln in res.stdout.splitlines() if ln.startswith("MAXDIFF")]
     assert line, res.stderr[-3000:]
     assert float(line[0].split()[1]) == 0.0
+    # loading a policy prints nothing that is not about the run (PEFT's version notice, loss_type note)
+    assert "FutureWarning" not in res.stderr and "loss_type" not in res.stderr, res.stderr[-2000:]
 
 
 def _frames(root):
