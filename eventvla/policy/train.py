@@ -303,10 +303,17 @@ def _seed_everything(seed: int) -> None:
 
 
 def _rng_state() -> dict:
+    """Every RNG's state as tensors and plain numbers (loadable with ``weights_only=True``: no pickle)."""
     import numpy as np
     import torch
 
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+    kind, key, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, py_gauss = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": {"kind": kind, "key": torch.from_numpy(key.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "gauss": float(gauss)},
+            "python": {"version": int(version), "internal": torch.tensor(internal, dtype=torch.int64),
+                       "gauss": py_gauss},
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
 
 
@@ -315,8 +322,10 @@ def _set_rng_state(state: dict) -> None:
     import torch
 
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(int(x) for x in p["internal"].tolist()), p["gauss"]))
     if state["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
@@ -363,7 +372,11 @@ def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[i
     with torch.no_grad():
         for n, w in weights.items():
             params[n].copy_(w.to(params[n].device))
-    state = torch.load(path / "training_state.pt", weights_only=False)
+    try:  # tensors and plain containers only: a tampered file cannot run code while it loads
+        state = torch.load(path / "training_state.pt", weights_only=True)
+    except Exception as err:  # noqa: BLE001 (torch raises UnpicklingError or RuntimeError, by version)
+        raise UserError(f"{path / 'training_state.pt'}: not a plain tensor checkpoint (refused to unpickle "
+                        f"it: {str(err).splitlines()[0]}); resume=false or a new output_dir starts over") from err
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])
     _set_rng_state(state["rng"])

@@ -166,3 +166,35 @@ def test_random_shift_moves_content_and_is_training_only():
     assert off(batch, ("cam",)) is batch  # off: the batch passes untouched
     with pytest.raises(ValueError, match="shift_px"):
         ImageAugment(AugmentSettings(shift_px=-1))
+
+
+def test_resume_refuses_a_tampered_training_state_without_running_it(dataset, tmp_path):
+    import os
+
+    from eventvla.cli.common import UserError
+
+    run = tmp_path / "base"
+    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", "steps=4", "save_every=2"]
+    train(load_config("train_base", TrainConfig, [*args, "max_steps_this_run=2"]))
+    state = run / "checkpoints" / "step_00000002" / "training_state.pt"
+    assert torch.load(state, weights_only=True)["rng"]["numpy"]["kind"] == "MT19937"  # plain tensors
+    import random
+
+    import numpy as np
+
+    from eventvla.policy.train import _rng_state, _set_rng_state
+
+    saved = _rng_state()
+    drawn = (random.random(), float(np.random.rand()), float(torch.rand(1)))
+    _set_rng_state(saved)
+    assert (random.random(), float(np.random.rand()), float(torch.rand(1))) == drawn  # restored exactly
+    marker = tmp_path / "code_ran"
+
+    class Payload:
+        def __reduce__(self):
+            return os.system, (f"touch {marker}",)
+
+    torch.save({"optimizer": Payload()}, state)
+    with pytest.raises(UserError, match="training_state.pt: not a plain tensor checkpoint"):
+        train(load_config("train_base", TrainConfig, args))
+    assert not marker.exists()
