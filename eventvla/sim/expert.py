@@ -33,7 +33,7 @@ import numpy as np
 
 from eventvla.runtime.loop import ChunkResult, InferenceRequest
 from eventvla.sim.scene import CONTROL_HZ
-from eventvla.sim.teleop import ScriptedTeleop
+from eventvla.sim.teleop import REACTION_DELAY_S, ScriptedTeleop
 
 #: Oracle scores are 0 or 1: any threshold between declares an event on a perturbation.
 ORACLE_THRESHOLD = 0.5
@@ -67,7 +67,7 @@ class ExpertChunks:
         seed: The operator's per-episode variation (speeds, heights, tremor).
     """
 
-    def __init__(self, world: Any, horizon: int, reaction_delay_s: float = 0.3, seed: int = 0):
+    def __init__(self, world: Any, horizon: int, reaction_delay_s: float = REACTION_DELAY_S, seed: int = 0):
         self.world, self.horizon = world, int(horizon)
         self.reaction_delay_s, self.seed = float(reaction_delay_s), int(seed)
         self.delay_steps = int(round(self.reaction_delay_s * CONTROL_HZ))

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from eventvla.sim.logs import EPOCH_NS, Message, is_complete, read_metadata, write_bag, write_mcap
-from eventvla.sim.scene import CONDITIONS, LAYOUTS, TASKS
+from eventvla.sim.scene import CONDITIONS, CONTROL_HZ, LAYOUTS, TASKS
+from eventvla.sim.teleop import REACTION_DELAY_S
 
 FORMATS = ("mcap", "bag", "both")
 
@@ -89,10 +90,10 @@ class RecordConfig:
     image_size: int = 128
     layout: str = "default"
     jpeg_quality: int = 90
-    reaction_delay_s: float = 0.3
+    reaction_delay_s: float = REACTION_DELAY_S
     time_limit_s: float = 12.0
     stamp_jitter_ms: float = 2.0
-    dart: DartNoise = field(default_factory=lambda: DartNoise())
+    dart: DartNoise = field(default_factory=DartNoise)
     workers: int = 2
     start_method: str = "spawn"
 
@@ -193,7 +194,7 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
     n_events, last_cmd = 0, None
     dart_rng = np.random.default_rng([job.seed, 15485863])  # the DART offset only
-    keep = float(np.exp(-1.0 / (30.0 * cfg.dart.tau_s)))
+    keep = float(np.exp(-1.0 / (CONTROL_HZ * cfg.dart.tau_s)))
     offset = np.zeros(3)
     while True:
         for cam, img in obs.images.items():

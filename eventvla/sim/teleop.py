@@ -24,6 +24,8 @@ from eventvla.sim.scene import CONTROL_HZ, CUBE_HALF, OBSTACLE_PARK, PLATE_HALF_
 from eventvla.sim.world import Observation, World
 
 _DT = 1.0 / CONTROL_HZ
+#: The scripted operator's perception delay (s): the recorder's and the expert chunk source's default.
+REACTION_DELAY_S = 0.3
 
 
 class ScriptedTeleop:
@@ -39,7 +41,7 @@ class ScriptedTeleop:
         phase: Current phase name.
     """
 
-    def __init__(self, world: World, reaction_delay_s: float = 0.3, seed: int = 0):
+    def __init__(self, world: World, reaction_delay_s: float = REACTION_DELAY_S, seed: int = 0):
         if reaction_delay_s < 0:
             raise ValueError(f"reaction_delay_s={reaction_delay_s}: expected >= 0")
         self.world = world

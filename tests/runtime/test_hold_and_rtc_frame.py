@@ -18,7 +18,7 @@ from eventvla.sim.world import World, WorldConfig
 
 def _held_after_first_inference(method: str, seed: int, hold_fn=None) -> tuple[bool, float]:
     """Runs ``method``'s scheduler until its first chunk arrives; (grasped, cube drop in m) then."""
-    cfg = SchedulerConfig(**{k: v for k, v in METHODS[method].items()})
+    cfg = SchedulerConfig(**METHODS[method])
     sched = build_scheduler(cfg, threshold=1e9 if cfg.name == "event" else None)
 
     def never_used(request: InferenceRequest) -> ChunkResult:
