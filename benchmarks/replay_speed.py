@@ -43,10 +43,10 @@ def tiny_run(root: Path, image_size: int, threshold: float) -> Path:
     import torch
 
     from eventvla.events.decoder import DecoderConfig, EventDecoder, save_decoder
+    from eventvla.export import ExportConfig, export_bundle
     from eventvla.io import atomic_write_json
     from eventvla.policy.adapter import ABS_ACTION_STATS, build_policy, save_policy
     from eventvla.policy.variants import PolicyConfig
-    from eventvla.runtime.bundle import ExportConfig, export_bundle
 
     names = ["x", "y", "z", "gripper"]
     feats = {**{c: {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"]}
@@ -88,7 +88,7 @@ def main() -> None:
 
     import torch
 
-    from eventvla.sim.replay import Replayer
+    from eventvla.sim.closed_loop import Replayer
 
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:

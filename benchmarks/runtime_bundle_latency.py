@@ -101,7 +101,8 @@ def bench(variant: str, device: str, dtype: str, cams: int, camera_px: int, poli
           iters: int, warmup: int) -> dict:
     """Exports a bundle from random-init modules and times it against the eager modules."""
     from eventvla.events.decoder import DecoderConfig, EventDecoder
-    from eventvla.runtime.bundle import PARTS, load_bundle, write_bundle
+    from eventvla.export import write_bundle
+    from eventvla.runtime.bundle import PARTS, load_bundle
 
     t0 = time.perf_counter()
     enc, (n, tokens, width), resolution = _vision_encoder(variant, cams, camera_px, policy_px, device)

@@ -17,6 +17,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from eventvla.errors import UsageError
+
 CONF_DIR = Path(os.environ.get("EVENTVLA_CONF_DIR", Path(__file__).resolve().parents[1] / "conf"))
 
 
@@ -26,7 +28,7 @@ CONF_DIR = Path(os.environ.get("EVENTVLA_CONF_DIR", Path(__file__).resolve().par
 SCHEMA_DEFAULT = "_schema"
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError):
     """A configuration that does not compose or does not match its schema."""
 
 

@@ -17,6 +17,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from eventvla.errors import MissingInputError
 from eventvla.io import atomic_write_text
 
 SIDECAR = Path("meta") / "eventvla_episodes.jsonl"
@@ -63,13 +64,13 @@ def read_episode_infos(root: Path | str) -> list[EpisodeInfo]:
     """Reads the sidecar of the dataset at ``root``.
 
     Raises:
-        FileNotFoundError: the dataset has no sidecar (it was not written by ``eventvla import-logs``),
+        MissingInputError: the dataset has no sidecar (it was not written by ``eventvla import-logs``),
             so the static/dynamic condition of its episodes is unknown.
         ValueError: a line is malformed; the message names the file, the line and the field.
     """
     path = Path(root) / SIDECAR
     if not path.is_file():
-        raise FileNotFoundError(
+        raise MissingInputError(
             f"{path}: missing. The dataset has no per-episode condition (static/dynamic); "
             "import it with `eventvla import-logs` or write the sidecar (see data/README.md).")
     infos = []

@@ -16,6 +16,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from eventvla.errors import OutputExistsError
+
 DONE_MARKER = "_SUCCESS"
 
 
@@ -65,11 +67,11 @@ def atomic_dir(path: Path | str, overwrite: bool = False) -> Iterator[Path]:
     """Yields a temporary directory that replaces ``path`` only when the block succeeds.
 
     Raises:
-        FileExistsError: ``path`` exists and ``overwrite`` is false.
+        OutputExistsError: ``path`` exists and ``overwrite`` is false.
     """
     path = Path(path)
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists (pass overwrite to replace it)")
+        raise OutputExistsError(f"{path} already exists (pass overwrite to replace it)")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_sibling(path)
     tmp.mkdir()
@@ -94,3 +96,24 @@ def mark_done(directory: Path | str, info: dict[str, Any] | None = None) -> Path
 
 def is_done(directory: Path | str) -> bool:
     return (Path(directory) / DONE_MARKER).is_file()
+
+
+def rounded(obj: Any, digits: int = 6) -> Any:
+    """A JSON-able copy with floats rounded (stable across runs and last-bit noise; non-finite -> None),
+    numpy scalars and arrays as Python values; containers recursively."""
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, float | np.floating):
+        value = float(obj)
+        return round(value, digits) if math.isfinite(value) else None
+    if isinstance(obj, dict):
+        return {str(k): rounded(v, digits) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [rounded(v, digits) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return rounded(obj.tolist(), digits)
+    if isinstance(obj, np.integer | np.bool_):
+        return obj.item()
+    return obj

@@ -78,12 +78,9 @@ def _loss_plot(metrics: list[dict], out: Path, title: str) -> Path | None:
     points = [(m["step"], m["loss"]) for m in metrics if "step" in m and "loss" in m]
     if not points:
         return None
-    import matplotlib
+    from eventvla.plots import pyplot, save_png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3))
+    fig, ax = pyplot().subplots(figsize=(5, 3))
     ax.plot(*zip(*points, strict=True), lw=1)
     val = [(m["step"], m["val_loss"]) for m in metrics if "val_loss" in m]
     if val:
@@ -91,10 +88,7 @@ def _loss_plot(metrics: list[dict], out: Path, title: str) -> Path | None:
         ax.legend()
     ax.set(xlabel="step", ylabel="flow loss", title=title, yscale="log")
     fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_png(fig, out, dpi=110, tight=False)
 
 
 def build_report(cfg: ReportConfig) -> Path:

@@ -1,10 +1,13 @@
-"""What every command shares: config composition, --print-config, error reporting.
+"""What every command shares: config composition, --print-config, options as overrides, error reporting.
 
 Usage (inside a command module):
     @app.command("finetune")
     def finetune(overrides: Overrides = None, print_config: PrintConfig = False):
         from eventvla.policy.finetune import FinetuneConfig, finetune as run
-        execute("finetune", FinetuneConfig, run, overrides, print_config)
+        execute("finetune", FinetuneConfig, run, overrides, print_config, extra=as_overrides(output_dir=output))
+
+Errors: library code raises :class:`eventvla.errors.EventvlaError` subclasses; :func:`execute` is the one
+place that turns them into a message on stderr (no traceback) and the error's exit code.
 """
 
 from __future__ import annotations
@@ -15,7 +18,8 @@ from typing import Annotated, Any
 
 import typer
 
-from eventvla.config import ConfigError, load_config, to_yaml
+from eventvla.config import load_config, to_yaml
+from eventvla.errors import EventvlaError
 
 #: Registry of config name (``conf/<name>.yaml``) -> (argv of the command, ``"module:Class"`` schema),
 #: filled by each command module's register(); the config test composes every entry here.
@@ -29,15 +33,27 @@ Overrides = Annotated[
 PrintConfig = Annotated[bool, typer.Option("--print-config", help="Print the resolved config and exit.")]
 
 
-class UserError(RuntimeError):
-    """An error caused by input (a file, a field, a value); reported without a traceback.
+def quote(value: object) -> str:
+    """A value as a Hydra string literal (paths may hold characters the override grammar reserves)."""
+    return "'" + str(value).replace("\\", "\\\\").replace("'", "\\'") + "'"
 
-    ``exit_code`` lets stages report what happened (the importer uses distinct codes).
-    """
 
-    def __init__(self, message: str, exit_code: int = 1):
-        super().__init__(message)
-        self.exit_code = exit_code
+def as_overrides(**options: object) -> list[str]:
+    """Typed CLI options as overrides: ``key='value'`` for each option given (None = not given);
+    a list becomes ``key=['a','b']``, a bool ``key=true|false``, a number stays a number."""
+    out = []
+    for key, value in options.items():
+        if value is None:
+            continue
+        if isinstance(value, list | tuple):
+            out.append(f"{key}=[{','.join(quote(v) for v in value)}]")
+        elif isinstance(value, bool):
+            out.append(f"{key}={str(value).lower()}")
+        elif isinstance(value, int | float):
+            out.append(f"{key}={value}")
+        else:
+            out.append(f"{key}={quote(value)}")
+    return out
 
 
 def register_schema(config_name: str, schema_path: str, argv: tuple[str, ...] | None = None) -> None:
@@ -63,15 +79,12 @@ def execute[T](command: str, schema: type[T], run: Callable[[T], Any], overrides
     """
     try:
         cfg = load_config(command, schema, [*extra, *(overrides or [])])
-    except ConfigError as err:
-        typer.secho(f"error: {err}", fg="red", err=True)
-        raise typer.Exit(2) from err
-    if print_config:
-        typer.echo(to_yaml(cfg), nl=False)
-        return None
-    try:
+        if print_config:
+            typer.echo(to_yaml(cfg), nl=False)
+            return None
         return run(cfg)
-    except UserError as err:
+    except EventvlaError as err:  # the one place an error becomes a message and an exit code
+        sys.stdout.flush()
         typer.secho(f"error: {err}", fg="red", err=True)
         sys.stderr.flush()
         raise typer.Exit(err.exit_code) from err

@@ -12,26 +12,7 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import Overrides, PrintConfig, UserError, execute, register_schema
-
-
-def _quote(value: str) -> str:
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
-
-
-def _guarded(run):
-    """Turns the stages' input errors into UserError (reported without a traceback)."""
-
-    def call(cfg):
-        from eventvla.events.decoder import DecoderError
-        from eventvla.events.shards import EventStoreError
-
-        try:
-            return run(cfg)
-        except (DecoderError, EventStoreError, FileNotFoundError, FileExistsError) as err:
-            raise UserError(str(err)) from err
-
-    return call
+from eventvla.cli.common import Overrides, PrintConfig, as_overrides, execute, register_schema
 
 
 def register(app: typer.Typer) -> None:
@@ -60,9 +41,8 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"{cfg.output_dir}: step {m.get('step')}, val spearman {m.get('spearman', float('nan')):.3f}, "
                        f"event-vs-static AUROC {m.get('auroc_event_vs_static', float('nan')):.3f}")
 
-        extra = [f"events_dir={_quote(events)}"] if events else []
-        extra += [f"output_dir={_quote(output)}"] if output else []
-        execute("train_decoder", TrainDecoderConfig, _guarded(report), overrides, print_config, extra=extra)
+        execute("train_decoder", TrainDecoderConfig, report, overrides, print_config,
+                extra=as_overrides(events_dir=events, output_dir=output))
 
     @app.command("calibrate")
     def calibrate(
@@ -96,7 +76,5 @@ def register(app: typer.Typer) -> None:
                 typer.secho(f"warning: {warning}", fg="yellow", err=True)
             typer.echo(f"wrote {cfg.thresholds_path} and {cfg.output_dir}/")
 
-        extra = [f"decoder_dir={_quote(decoder)}"] if decoder else []
-        extra += [f"output_dir={_quote(output)}"] if output else []
-        extra += [f"thresholds_path={_quote(thresholds)}"] if thresholds else []
-        execute("calibrate", CalibrateConfig, _guarded(report), overrides, print_config, extra=extra)
+        execute("calibrate", CalibrateConfig, report, overrides, print_config,
+                extra=as_overrides(decoder_dir=decoder, output_dir=output, thresholds_path=thresholds))

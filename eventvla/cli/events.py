@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import PrintConfig, UserError, execute, register_schema
+from eventvla.cli.common import PrintConfig, as_overrides, execute, register_schema
 
 
 def register(app: typer.Typer) -> None:
@@ -44,24 +44,15 @@ def register(app: typer.Typer) -> None:
         if any(w != "aggregate" for w in words):
             typer.secho(f"error: unexpected argument(s) {words}: only 'aggregate' or key=value", fg="red", err=True)
             raise typer.Exit(2)
-        extra = ["aggregate=true"] if words else []
-        extra += [f"dataset_dir={_quote(dataset)}"] if dataset else []
-        extra += [f"checkpoint={_quote(checkpoint)}"] if checkpoint else []
-        extra += [f"output_dir={_quote(output)}"] if output else []
+        extra = as_overrides(aggregate=True if words else None, dataset_dir=dataset, checkpoint=checkpoint,
+                             output_dir=output)
         execute("build_events", BuildEventsConfig, _run, overrides, print_config, extra=extra)
 
 
-def _quote(value: str) -> str:
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
-
-
 def _run(cfg) -> None:
-    from eventvla.events.build import BuildEventsError, build_events
+    from eventvla.events.build import build_events
 
-    try:
-        result = build_events(cfg)
-    except (BuildEventsError, FileExistsError) as err:
-        raise UserError(str(err)) from err
+    result = build_events(cfg)
     if "shards" in result:
         typer.echo(f"{cfg.output_dir}: {result['num_pairs']} pairs, {result['num_feature_rows']} feature rows, "
                    f"{result['num_episodes']} episodes ({len(result['skipped'])} skipped)")

@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import PrintConfig, execute, register_schema
+from eventvla.cli.common import PrintConfig, as_overrides, execute, register_schema
 
 
 def register(app: typer.Typer) -> None:
@@ -39,16 +39,9 @@ def register(app: typer.Typer) -> None:
 
         logs = [p for p in paths or [] if "=" not in p]
         overrides = [p for p in paths or [] if "=" in p]
-        extra = [f"inputs=[{','.join(_quote(p) for p in logs)}]"] if logs else []
-        extra += [f"output_dir={_quote(output)}"] if output else []
-        extra += ["dry_run=true"] * dry_run + ["skip_bad=true"] * skip_bad
-        extra += [f"workers={workers}"] if workers is not None else []
+        extra = as_overrides(inputs=logs or None, output_dir=output, dry_run=True if dry_run else None,
+                             skip_bad=True if skip_bad else None, workers=workers)
         execute("import_logs", ImportConfig, _run, overrides, print_config, extra=extra)
-
-
-def _quote(value: str) -> str:
-    """A path as a Hydra string literal (paths may hold characters the override grammar reserves)."""
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
 def _run(cfg) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import typer
 
-from eventvla.cli.common import Overrides, PrintConfig, execute, register_schema
+from eventvla.cli.common import Overrides, PrintConfig, as_overrides, execute, register_schema
 
 SCHEMA = "eventvla.policy.train:TrainConfig"
 
@@ -40,7 +40,7 @@ def register(app: typer.Typer) -> None:
         from eventvla.policy.train import TrainConfig
 
         execute("train_base", TrainConfig, _run, overrides, print_config,
-                extra=[f"output_dir={output}"] if output else [])
+                extra=as_overrides(output_dir=output))
 
     @app.command("finetune")
     def finetune(
@@ -57,4 +57,4 @@ def register(app: typer.Typer) -> None:
         from eventvla.policy.train import TrainConfig
 
         execute("finetune", TrainConfig, _run, overrides, print_config,
-                extra=[f"output_dir={output}"] if output else [])
+                extra=as_overrides(output_dir=output))

@@ -15,27 +15,13 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import Overrides, PrintConfig, UserError, execute, register_schema
+from eventvla.cli.common import Overrides, PrintConfig, as_overrides, execute, register_schema
 
 Bundle = Annotated[str | None, typer.Option("--bundle", "-b", help="Bundle folder (sets bundle_dir; "
                                             "default <run_dir>/bundle).")]
 Policy = Annotated[str | None, typer.Option("--policy", "-p", help="Fine-tuned policy checkpoint (sets policy_dir; "
                                             "default <run_dir>/finetune/final).")]
 Output = Annotated[Path | None, typer.Option("--output", "-o", help="Output directory (sets output_dir).")]
-
-
-def _extra(**opts: object) -> list[str]:
-    return [f"{key}={value}" for key, value in opts.items() if value is not None]
-
-
-def _guarded(fn):
-    """Bad input (a missing bundle, an unknown method, a resumed folder of other parameters) -> UserError."""
-    def wrapped(cfg):
-        try:
-            return fn(cfg)
-        except (ValueError, FileNotFoundError, FileExistsError) as err:
-            raise UserError(str(err)) from err
-    return wrapped
 
 
 def _pct(cell: dict, stage: str) -> str:
@@ -45,7 +31,7 @@ def _pct(cell: dict, stage: str) -> str:
 def register(app: typer.Typer) -> None:
     register_schema("replay", "eventvla.sim.replay:ReplayConfig", argv=("replay",))
     register_schema("benchmark", "eventvla.sim.benchmark:BenchmarkConfig", argv=("benchmark",))
-    register_schema("replay_log", "eventvla.sim.openloop:ReplayLogConfig", argv=("replay-log",))
+    register_schema("replay_log", "eventvla.events.openloop:ReplayLogConfig", argv=("replay-log",))
 
     @app.command("replay")
     def replay(bundle: Bundle = None, policy: Policy = None, output: Output = None,
@@ -66,14 +52,14 @@ def register(app: typer.Typer) -> None:
         from eventvla.sim.replay import replay as run
 
         def report(cfg: ReplayConfig) -> None:
-            s = _guarded(run)(cfg)
+            s = run(cfg)
             typer.echo(f"{cfg.method} / {cfg.setting} ({cfg.chunk_source} chunks): " + ", ".join(
                 f"{st} {_pct(s, st)}" for st in ("pick", "avoid", "place", "full"))
                 + f"; {s['inferences']:.1f} inferences, {s['events']:.1f} events per trial")
             typer.echo(f"summary: {Path(cfg.output_dir) / 'summary.json'}")
 
         execute("replay", ReplayConfig, report, overrides, print_config,
-                extra=_extra(bundle_dir=bundle, policy_dir=policy, output_dir=output))
+                extra=as_overrides(bundle_dir=bundle, policy_dir=policy, output_dir=output))
 
     @app.command("benchmark")
     def benchmark(bundle: Bundle = None, policy: Policy = None, output: Output = None,
@@ -93,7 +79,7 @@ def register(app: typer.Typer) -> None:
         from eventvla.sim.benchmark import benchmark as run
 
         def report(cfg: BenchmarkConfig) -> None:
-            results = _guarded(run)(cfg)
+            results = run(cfg)
             out = Path(cfg.output_dir)
             for name in ("table2", "task2"):
                 if (out / f"{name}.md").is_file():
@@ -102,7 +88,7 @@ def register(app: typer.Typer) -> None:
                        f"{len(results['settings'])} settings x {results['trials']} trials)")
 
         execute("benchmark", BenchmarkConfig, report, overrides, print_config,
-                extra=_extra(bundle_dir=bundle, policy_dir=policy, output_dir=output))
+                extra=as_overrides(bundle_dir=bundle, policy_dir=policy, output_dir=output))
 
     @app.command("replay-log")
     def replay_log(bundle: Bundle = None,
@@ -118,15 +104,15 @@ def register(app: typer.Typer) -> None:
         (default: the first dynamic one), threshold_task=pick_place. Example:
         eventvla replay-log run_dir=runs/sim episode=41
         """
-        from eventvla.sim.openloop import ReplayLogConfig
-        from eventvla.sim.openloop import replay_log as run
+        from eventvla.events.openloop import ReplayLogConfig
+        from eventvla.events.openloop import replay_log as run
 
         def report(cfg: ReplayLogConfig) -> None:
-            doc = _guarded(run)(cfg)
+            doc = run(cfg)
             typer.echo(f"episode {doc['episode']}: {len(doc['triggers'])} triggers, {doc['detected']}/"
                        f"{len(doc['perturbations'])} perturbations detected within {cfg.match_window_s} s, "
                        f"{doc['unmatched_triggers']} unmatched triggers")
             typer.echo(f"wrote {Path(cfg.output_dir)}/episode_{doc['episode']:06d}.json|png")
 
         execute("replay_log", ReplayLogConfig, report, overrides, print_config,
-                extra=_extra(bundle_dir=bundle, dataset=dataset, output_dir=output))
+                extra=as_overrides(bundle_dir=bundle, dataset=dataset, output_dir=output))

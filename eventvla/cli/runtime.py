@@ -12,15 +12,11 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import Overrides, PrintConfig, UserError, execute, register_schema
-
-
-def _quote(value: str) -> str:
-    return "'" + value.replace("\\", "\\\\").replace("'", "\\'") + "'"
+from eventvla.cli.common import Overrides, PrintConfig, as_overrides, execute, register_schema
 
 
 def register(app: typer.Typer) -> None:
-    register_schema("export", "eventvla.runtime.bundle:ExportConfig", argv=("export",))
+    register_schema("export", "eventvla.export:ExportConfig", argv=("export",))
 
     @app.command("export")
     def export(
@@ -45,22 +41,17 @@ def register(app: typer.Typer) -> None:
         dynamicvla|rtc>) and provenance (versions, config, sha256 of the inputs). The scores are
         checked against the Python modules before the bundle is renamed into place.
         """
-        from eventvla.runtime.bundle import BundleError, ExportConfig, export_bundle
+        from eventvla.export import ExportConfig, export_bundle
 
         def run(cfg: ExportConfig) -> None:
-            try:
-                out = export_bundle(cfg)
-            except (BundleError, FileExistsError) as err:
-                raise UserError(str(err)) from err
             import json
+
+            out = export_bundle(cfg)
 
             meta = json.loads((out / "bundle.json").read_text())
             tasks = ", ".join(f"{t} {v:.4g}" for t, v in meta["thresholds"]["tasks"].items())
             typer.echo(f"wrote {out}/ (estimator {meta['estimator']['feature_shape']} features, "
                        f"max |bundle - python| {meta['verification']['max_abs_diff']:.2g}; thresholds: {tasks})")
 
-        extra = [f"policy_dir={_quote(policy)}"] if policy else []
-        extra += [f"decoder_dir={_quote(decoder)}"] if decoder else []
-        extra += [f"thresholds={_quote(thresholds)}"] if thresholds else []
-        extra += [f"output_dir={_quote(output)}"] if output else []
-        execute("export", ExportConfig, run, overrides, print_config, extra=extra)
+        execute("export", ExportConfig, run, overrides, print_config,
+                extra=as_overrides(policy_dir=policy, decoder_dir=decoder, thresholds=thresholds, output_dir=output))

@@ -7,19 +7,9 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import Overrides, PrintConfig, UserError, execute, register_schema
+from eventvla.cli.common import Overrides, PrintConfig, as_overrides, execute, register_schema
 
 Output = Annotated[Path | None, typer.Option("--output", "-o", help="Output directory (sets output_dir).")]
-
-
-def _run(fn):
-    """Turns the library's ValueErrors (bad config values, named by key) into user errors."""
-    def wrapped(cfg):
-        try:
-            return fn(cfg)
-        except ValueError as err:
-            raise UserError(str(err)) from err
-    return wrapped
 
 
 def register(app: typer.Typer) -> None:
@@ -43,7 +33,7 @@ def register(app: typer.Typer) -> None:
         from eventvla.sim.record import record as run
 
         def report(cfg):
-            summary = _run(run)(cfg)
+            summary = run(cfg)
             typer.echo(f"{summary['recorded']} recorded, {summary['skipped']} skipped in {summary['wall_s']:.1f} s"
                        + (f" ({summary['realtime_factor']:.1f}x real time)" if summary["realtime_factor"] else ""))
             for task, conds in summary["success"].items():
@@ -52,7 +42,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"summary: {Path(cfg.output_dir) / 'record_summary.json'}")
 
         execute("sim_record", RecordConfig, report, overrides, print_config,
-                extra=[f"output_dir={output}"] if output else [])
+                extra=as_overrides(output_dir=output))
 
     @sim.command("video")
     def video(output: Output = None, overrides: Overrides = None, print_config: PrintConfig = False) -> None:
@@ -64,8 +54,8 @@ def register(app: typer.Typer) -> None:
         from eventvla.sim.video import VideoConfig, render_videos
 
         def report(cfg):
-            for path in _run(render_videos)(cfg):
+            for path in render_videos(cfg):
                 typer.echo(str(path))
 
         execute("sim_video", VideoConfig, report, overrides, print_config,
-                extra=[f"output_dir={output}"] if output else [])
+                extra=as_overrides(output_dir=output))

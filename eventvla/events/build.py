@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from eventvla.errors import InputError
 from eventvla.events import labels as L
 from eventvla.events.shards import (
     RankWriter,
@@ -101,7 +102,7 @@ class BuildEventsConfig:
     compression_level: int = 3
 
 
-class BuildEventsError(ValueError):
+class BuildEventsError(InputError):
     """Bad input to the build (dataset, sidecar, checkpoint, output_dir)."""
 
 

@@ -370,12 +370,8 @@ def write_report(out_dir: Path, distributions: dict, entries: dict, sims: dict, 
     """Fig. 3-style PNGs (one per task), ``score_summary.{csv,md}`` and ``score_histogram.csv``."""
     import csv
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from eventvla.io import atomic_write_text
+    from eventvla.plots import pyplot, save_png
 
     rows = summary_rows(distributions, entries)
     with open(out_dir / "score_summary.csv", "w", newline="") as f:
@@ -384,7 +380,7 @@ def write_report(out_dir: Path, distributions: dict, entries: dict, sims: dict, 
         writer.writerows(rows)
     hist_rows = []
     for task, by_cond in distributions.items():
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        fig, axes = pyplot().subplots(1, 2, figsize=(10, 3.6))
         for ax, (kind, column, thr) in zip(axes, (("decoder score", "pred", entries[task]["threshold"]),
                                                   ("Algorithm 1 label", "score", entries[task]["label_threshold"])),
                                            strict=True):
@@ -406,8 +402,7 @@ def write_report(out_dir: Path, distributions: dict, entries: dict, sims: dict, 
             ax.legend(fontsize=8)
         fig.suptitle(f"{task}: event scores, static vs dynamic (held-out episodes)")
         fig.tight_layout()
-        fig.savefig(out_dir / f"scores_{task}.png", dpi=120)
-        plt.close(fig)
+        save_png(fig, out_dir / f"scores_{task}.png", tight=False)
     with open(out_dir / "score_histogram.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=["task", "score", "condition", "log10_lo", "log10_hi", "count"])
         writer.writeheader()

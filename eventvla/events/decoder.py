@@ -30,12 +30,14 @@ from typing import Any
 import torch
 from torch import nn
 
+from eventvla.errors import InputError, MissingInputError
+
 WEIGHTS_FILE = "decoder.safetensors"
 CONFIG_FILE = "decoder.json"
 FORMAT_VERSION = 1
 
 
-class DecoderError(ValueError):
+class DecoderError(InputError):
     """Bad input to the decoder stages (config, events, outputs); the message names file and field."""
 
 
@@ -213,7 +215,7 @@ def load_decoder(path: Path | str) -> tuple[EventDecoder, DecoderConfig, dict[st
         ``(model in eval mode on the CPU, its config, its metadata)``.
 
     Raises:
-        FileNotFoundError: a file is missing (the message names it).
+        MissingInputError: a file is missing (the message names it).
         ValueError: the config does not match the schema or the weights do not match the config.
     """
     from safetensors.torch import load_file
@@ -221,7 +223,7 @@ def load_decoder(path: Path | str) -> tuple[EventDecoder, DecoderConfig, dict[st
     path = Path(path)
     for name in (CONFIG_FILE, WEIGHTS_FILE):
         if not (path / name).is_file():
-            raise FileNotFoundError(f"{path / name}: missing; expected a `eventvla train-decoder` output")
+            raise MissingInputError(f"{path / name}: missing; expected a `eventvla train-decoder` output")
     doc = json.loads((path / CONFIG_FILE).read_text())
     fields = {f.name for f in dataclasses.fields(DecoderConfig)}
     raw = doc.get("config", {})

@@ -34,6 +34,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from eventvla.errors import InputError
 from eventvla.io import DONE_MARKER, atomic_path, atomic_write_json, is_done, mark_done, temp_sibling
 
 FORMAT = "eventvla.events/1"
@@ -67,7 +68,7 @@ EPISODES_SCHEMA = pa.schema([
 SCHEMAS = {"features": FEATURES_SCHEMA, "pairs": PAIRS_SCHEMA}
 
 
-class EventStoreError(ValueError):
+class EventStoreError(InputError):
     """An events directory that is incomplete, inconsistent, or from another run."""
 
 

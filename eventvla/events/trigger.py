@@ -24,6 +24,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from eventvla.errors import MissingInputError
+
 
 class EventTrigger:
     """Stateful form of the ``count``-consecutive-exceedances rule (one per rollout).
@@ -81,12 +83,12 @@ def load_thresholds(path: Path | str) -> dict[str, Any]:
     """Reads and checks a ``thresholds.json`` written by ``eventvla calibrate``.
 
     Raises:
-        FileNotFoundError: no such file.
+        MissingInputError: no such file.
         ValueError: a required field is missing or malformed (the message names file and field).
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing; write it with `eventvla calibrate`")
+        raise MissingInputError(f"{path}: missing; write it with `eventvla calibrate`")
     doc = json.loads(path.read_text())
     for key in ("percentile", "consecutive", "tasks"):
         if key not in doc:

@@ -13,14 +13,15 @@ Modelled on ``mcap recover``: 0 nothing lost, 3 recovered with loss, other non-z
 
 from __future__ import annotations
 
-EXIT_OK = 0
-EXIT_BAD_INPUT = 1
-EXIT_USAGE = 2
+from eventvla.errors import EXIT_BAD_INPUT, EXIT_OK, EXIT_USAGE, InputError
+
+__all__ = ["EXIT_BAD_INPUT", "EXIT_OK", "EXIT_RECOVERED_WITH_LOSS", "EXIT_SKIPPED", "EXIT_USAGE", "LogError"]
+
 EXIT_RECOVERED_WITH_LOSS = 3
 EXIT_SKIPPED = 4
 
 
-class LogError(ValueError):
+class LogError(InputError):
     """A log (or one episode of it) cannot be imported; the message names the file and the problem."""
 
     def __init__(self, path: str, problem: str, episode: int | None = None):

@@ -24,16 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eventvla.cli.common import UserError
 from eventvla.episodes import EpisodeInfo, write_episode_infos
+from eventvla.errors import InputError, OutputExistsError, UsageError
 from eventvla.ingest.config import ON_MISSING, STATE_AT, ImportConfig
 from eventvla.ingest.decode import Episode, LogResult, decode_log
 from eventvla.ingest.errors import (
-    EXIT_BAD_INPUT,
     EXIT_OK,
     EXIT_RECOVERED_WITH_LOSS,
     EXIT_SKIPPED,
-    EXIT_USAGE,
     LogError,
 )
 from eventvla.ingest.readers import find_logs
@@ -90,23 +88,21 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
         The report; ``report.exit_code`` is 0, 3 (recovered with loss) or 4 (episodes skipped).
 
     Raises:
-        UserError: a bad log without ``skip_bad`` (exit code 1), a bad option or an existing output
-            (exit code 2); nothing is left in the output folder.
+        LogError, InputError: a bad log without ``skip_bad`` (exit code 1).
+        UsageError, OutputExistsError: a bad option or an existing output (exit code 2).
+        Nothing is left in the output folder.
     """
     if cfg.on_missing not in ON_MISSING:
-        raise UserError(f"on_missing={cfg.on_missing!r}, expected one of {ON_MISSING}", EXIT_USAGE)
+        raise UsageError(f"on_missing={cfg.on_missing!r}, expected one of {ON_MISSING}")
     if cfg.topic_map.state_at not in STATE_AT:
-        raise UserError(f"topic_map.state_at={cfg.topic_map.state_at!r}, expected one of {STATE_AT}", EXIT_USAGE)
+        raise UsageError(f"topic_map.state_at={cfg.topic_map.state_at!r}, expected one of {STATE_AT}")
     if not cfg.inputs:
-        raise UserError("no input logs: give PATH... (files or folders)", EXIT_USAGE)
+        raise UsageError("no input logs: give PATH... (files or folders)")
     out = Path(cfg.output_dir)
     _remove_stale_tmp(out)
     if out.exists() and not cfg.overwrite and not cfg.dry_run:
-        raise UserError(f"{out} already exists (pass overwrite=true to replace it)", EXIT_USAGE)
-    try:
-        logs = find_logs(cfg.inputs)
-    except LogError as err:
-        raise UserError(str(err), EXIT_BAD_INPUT) from err
+        raise OutputExistsError(f"{out} already exists (pass overwrite=true to replace it)")
+    logs = find_logs(cfg.inputs)  # LogError (an InputError) names a missing or unreadable input
     report = ImportReport(str(out), logs=len(logs), dry_run=cfg.dry_run)
     if cfg.dry_run:
         for result in _decoded(logs, cfg):
@@ -136,8 +132,8 @@ def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport)
             _add_episode(dataset, ep)
             infos.append(_info(len(infos), ep))
     if dataset is None:
-        raise UserError(f"no episode imported from {len(logs)} log(s); skipped: "
-                        + "; ".join(f"{s['source']}: {s['reason']}" for s in report.skipped), EXIT_BAD_INPUT)
+        raise InputError(f"no episode imported from {len(logs)} log(s); skipped: "
+                        + "; ".join(f"{s['source']}: {s['reason']}" for s in report.skipped))
     dataset.finalize()
     images = tmp / "images"
     if cfg.use_videos and images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
@@ -156,8 +152,6 @@ def _decoded(logs: list[Path], cfg: ImportConfig) -> Iterator[LogResult]:
     bar = tqdm(total=len(logs), desc="import-logs", unit="log", disable=None)
     try:
         yield from _results(logs, cfg, bar)
-    except LogError as err:
-        raise UserError(str(err), EXIT_BAD_INPUT) from None
     finally:
         bar.close()
 

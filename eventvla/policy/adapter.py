@@ -47,6 +47,8 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from torch import nn
 from torch.nn import functional as F  # noqa: N812
 
+from eventvla.errors import InputError
+from eventvla.images import scripted_resize_with_pad, to_chw_float
 from eventvla.io import atomic_write_json
 from eventvla.policy.tokenizer import shipped_tokenizer_dir
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
@@ -77,7 +79,7 @@ DEFAULT_LORA_TARGETS = (r"(.*\.(language_model|gemma_expert)\..*\.self_attn\.(q|
 _COPY_BASE_MAX_BYTES = 256 << 20
 
 
-class PolicyCheckpointError(ValueError):
+class PolicyCheckpointError(InputError):
     """A checkpoint directory that is missing, not eventvla's, or of another variant."""
 
 
@@ -252,18 +254,14 @@ class VisionEncoder(nn.Module):
         self.projector = copy.deepcopy(projector).float().eval().requires_grad_(False)
         self.resolution = (int(resolution[0]), int(resolution[1]))
         self.input_size = (int(input_size[0]), int(input_size[1]))
-        # Computed once in Python: under torch.jit.trace the same arithmetic on traced shapes rounds
-        # 64 / (64 / 56) down to 55 (seen with torch 2.11), which changes the features.
-        self._geometry = _resize_geometry(*self.input_size, *self.resolution)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         b, n, c, h, w = images.shape
         x = images.reshape(b * n, c, h, w).float()
         if self.input_size != self.resolution:  # PI05Policy._preprocess_images resizes exactly then
-            new_h, new_w, pads = self._geometry
-            # lerobot's resize_with_pad_torch, channels first (it permutes to channels last and back).
-            x = F.interpolate(x, size=(new_h, new_w), mode="bilinear", align_corners=False).clamp(0.0, 1.0)
-            x = F.pad(x, pads, mode="constant", value=0.0)
+            # scripted, so that a trace of this module keeps the size arithmetic in double precision
+            # (traced, 64 / (64 / 56) rounds down to 55 and changes the features)
+            x = scripted_resize_with_pad()(x, self.resolution[0], self.resolution[1])
         x = x * 2.0 - 1.0
         feats = self.projector(self.vision_tower(x).last_hidden_state)
         return feats.reshape(b, n, feats.shape[1], feats.shape[2])
@@ -348,7 +346,7 @@ class PolicyHandle:
         missing = [k for k in (*self.cameras, OBS_STATE, "task") if k not in frames[0]]
         if missing:
             raise KeyError(f"frame lacks {missing} (policy cameras {self.cameras})")
-        batch: dict[str, Any] = {c: torch.stack([_image_chw(f[c]) for f in frames]) for c in self.cameras}
+        batch: dict[str, Any] = {c: torch.stack([to_chw_float(f[c]) for f in frames]) for c in self.cameras}
         state = torch.stack([torch.as_tensor(np.asarray(f[OBS_STATE]), dtype=torch.float32) for f in frames])
         batch[OBS_STATE] = state
         batch["task"] = [str(f["task"]) for f in frames]
@@ -499,22 +497,6 @@ class PolicyHandle:
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.policy.parameters() if p.requires_grad or not trainable_only)
-
-
-def _resize_geometry(cur_h: int, cur_w: int, height: int, width: int) -> tuple[int, int, tuple[int, int, int, int]]:
-    """The resize size and padding of lerobot's ``resize_with_pad_torch`` (openpi's), in Python floats."""
-    ratio = max(cur_w / width, cur_h / height)
-    new_h, new_w = int(cur_h / ratio), int(cur_w / ratio)
-    pad_h0, rem_h = divmod(height - new_h, 2)
-    pad_w0, rem_w = divmod(width - new_w, 2)
-    return new_h, new_w, (pad_w0, pad_w0 + rem_w, pad_h0, pad_h0 + rem_h)
-
-
-def _image_chw(image) -> torch.Tensor:
-    t = torch.as_tensor(np.asarray(image)) if not isinstance(image, torch.Tensor) else image
-    if t.ndim == 3 and t.shape[-1] == 3 and t.shape[0] != 3:
-        t = t.permute(2, 0, 1)
-    return t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
 
 
 # ----------------------------------------------------------------------------- build, save, load

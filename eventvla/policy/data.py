@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from eventvla.episodes import read_episode_infos
+from eventvla.errors import MissingInputError
 
 SELECTIONS = ("static", "dynamic", "all")
 #: Keys of a dataset item that the policy uses (the rest, e.g. stamps, stays out of batches).
@@ -30,7 +31,7 @@ def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple
 
     Raises:
         ValueError: unknown condition, or no episode matches.
-        FileNotFoundError: the dataset has no ``meta/eventvla_episodes.jsonl``.
+        MissingInputError: the dataset has no ``meta/eventvla_episodes.jsonl``.
     """
     if condition not in SELECTIONS:
         raise ValueError(f"episodes={condition!r}: expected one of {SELECTIONS}")
@@ -80,7 +81,7 @@ def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, 
 
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
-        raise FileNotFoundError(f"{root}/meta/info.json: missing; expected a LeRobot v3 dataset directory")
+        raise MissingInputError(f"{root}/meta/info.json: missing; expected a LeRobot v3 dataset directory")
     probe = lerobot_dataset(repo_id=f"local/{root.name}", root=root, episodes=episodes[:1] if episodes else None)
     fps = probe.meta.fps
     delta = {ACTION: [i / fps for i in range(chunk_size)]} if with_chunks else None

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from eventvla.errors import MissingInputError
+
 VOCAB_SIZE = 512
 SPECIAL_TOKENS = ("<pad>", "<bos>", "<eos>", "<unk>")
 ASSET_DIR = Path(__file__).resolve().parent / "assets" / "tiny_tokenizer"
@@ -67,10 +69,10 @@ def shipped_tokenizer_dir() -> Path:
     """The committed tiny tokenizer (package data).
 
     Raises:
-        FileNotFoundError: the package data is missing (an install without ``assets/``).
+        MissingInputError: the package data is missing (an install without ``assets/``).
     """
     if not (ASSET_DIR / "tokenizer.json").is_file():
-        raise FileNotFoundError(f"{ASSET_DIR}/tokenizer.json: missing; rebuild it with "
+        raise MissingInputError(f"{ASSET_DIR}/tokenizer.json: missing; rebuild it with "
                                 "`python -m eventvla.policy.tokenizer` (eventvla.policy.tokenizer.build_tiny_tokenizer)")
     return ASSET_DIR
 

@@ -21,10 +21,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from eventvla.errors import InputError
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.variants import PolicyConfig
 
 NORMALIZATION = ("auto", "base", "dataset")
+
+
+class TrainError(InputError):
+    """A dataset, base checkpoint, resume state or setting that training cannot use (the message names it)."""
 
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
@@ -125,13 +130,12 @@ def train(cfg: TrainConfig) -> Path:
     early by ``max_steps_this_run``, the checkpoint to resume from).
 
     Raises:
-        eventvla.cli.common.UserError: bad dataset, base checkpoint or settings (message names them).
+        TrainError: bad dataset, base checkpoint or settings (message names them).
     """
     import torch
     from accelerate import Accelerator, DataLoaderConfiguration
     from tqdm import tqdm
 
-    from eventvla.cli.common import UserError
     from eventvla.config import save_resolved
     from eventvla.episodes import read_episode_infos
     from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
@@ -147,20 +151,20 @@ def train(cfg: TrainConfig) -> Path:
 
     out = Path(cfg.output_dir)
     if is_done(out):
-        raise UserError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
+        raise TrainError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
     if cfg.normalization not in NORMALIZATION:
-        raise UserError(f"normalization={cfg.normalization!r}, expected one of {NORMALIZATION}")
+        raise TrainError(f"normalization={cfg.normalization!r}, expected one of {NORMALIZATION}")
     if cfg.normalization == "base" and not cfg.init_from:
-        raise UserError("normalization=base needs a base checkpoint: set init_from")
+        raise TrainError("normalization=base needs a base checkpoint: set init_from")
     if cfg.lora.enabled and not (cfg.init_from or cfg.policy.pretrained_dir):
-        raise UserError("lora.enabled needs a base: set init_from (eventvla checkpoint) or policy.pretrained_dir")
+        raise TrainError("lora.enabled needs a base: set init_from (eventvla checkpoint) or policy.pretrained_dir")
     if cfg.init_from:  # fail before any heavy work when the base is of another variant
         try:
             base_meta = adapter.read_metadata(adapter.resolve_checkpoint(cfg.init_from))
         except adapter.PolicyCheckpointError as err:
-            raise UserError(f"init_from={cfg.init_from}: {err}") from err
+            raise TrainError(f"init_from={cfg.init_from}: {err}") from err
         if base_meta["variant"] != cfg.policy.variant:
-            raise UserError(f"init_from={cfg.init_from}: checkpoint variant is '{base_meta['variant']}', expected "
+            raise TrainError(f"init_from={cfg.init_from}: checkpoint variant is '{base_meta['variant']}', expected "
                             f"'{cfg.policy.variant}' (policy={cfg.policy.variant}); pick policy={base_meta['variant']}")
     accelerator = Accelerator(cpu=cfg.policy.device == "cpu", mixed_precision=cfg.mixed_precision,
                               dataloader_config=DataLoaderConfiguration(use_seedable_sampler=True))
@@ -172,7 +176,7 @@ def train(cfg: TrainConfig) -> Path:
         train_eps, heldout = split_heldout(selected, cfg.heldout_episodes, tasks)
         dataset = open_dataset(cfg.dataset_root, train_eps, cfg.policy.chunk_size, in_memory=cfg.cache_in_memory)
     except (FileNotFoundError, ValueError) as err:
-        raise UserError(f"dataset_root={cfg.dataset_root}: {err}") from err
+        raise TrainError(f"dataset_root={cfg.dataset_root}: {err}") from err
     stats = policy_stats(dataset, cfg.policy.chunk_size, cfg.policy.use_relative_actions)
     features = dataset.meta.features
 
@@ -181,11 +185,11 @@ def train(cfg: TrainConfig) -> Path:
         if cfg.init_from:
             handle = adapter.load_policy(cfg.init_from, expect_variant=cfg.policy.variant, device=device)
             if handle.chunk_size != cfg.policy.chunk_size:
-                raise UserError(f"init_from={cfg.init_from}: chunk_size {handle.chunk_size}, "
+                raise TrainError(f"init_from={cfg.init_from}: chunk_size {handle.chunk_size}, "
                                 f"config policy.chunk_size={cfg.policy.chunk_size}")
             mismatch = _feature_mismatch(handle, features)
             if cfg.normalization == "base" and mismatch:
-                raise UserError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")
+                raise TrainError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")
             use_base = cfg.normalization == "base" or (cfg.normalization == "auto" and not mismatch)
             if not use_base:
                 handle.set_stats(stats)
@@ -195,7 +199,7 @@ def train(cfg: TrainConfig) -> Path:
             handle = adapter.build_policy(cfg.policy, features, stats, seed=cfg.seed, device=device)
             handle.metadata["normalization"] = "dataset"
     except (adapter.PolicyCheckpointError, ValueError) as err:
-        raise UserError(str(err)) from err
+        raise TrainError(str(err)) from err
     if cfg.lora.enabled:
         handle.attach_lora(cfg.lora.r, cfg.lora.alpha, cfg.lora.dropout,
                            cfg.lora.target_modules or adapter.DEFAULT_LORA_TARGETS)
@@ -210,7 +214,7 @@ def train(cfg: TrainConfig) -> Path:
                                          num_workers=cfg.num_workers,
                                          generator=torch.Generator().manual_seed(cfg.seed))
     if len(loader) == 0:
-        raise UserError(f"dataset_root={cfg.dataset_root}: {len(dataset)} frames < batch_size={cfg.batch_size}")
+        raise TrainError(f"dataset_root={cfg.dataset_root}: {len(dataset)} frames < batch_size={cfg.batch_size}")
     model, optimizer, loader, scheduler = accelerator.prepare(policy, optimizer, loader, scheduler)
     augment = ImageAugment(cfg.augment, seed=cfg.seed + accelerator.process_index)
 
@@ -362,11 +366,10 @@ def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[i
     import torch
     from safetensors.torch import load_file
 
-    from eventvla.cli.common import UserError
 
     weights = load_file(str(path / "trainable.safetensors"))
     if sorted(weights) != sorted(names):
-        raise UserError(f"{path}: its trainable parameters do not match this run's (LoRA/variant changed?); "
+        raise TrainError(f"{path}: its trainable parameters do not match this run's (LoRA/variant changed?); "
                         "use a new output_dir or resume=false")
     params = dict(policy.named_parameters())
     with torch.no_grad():
@@ -375,7 +378,7 @@ def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[i
     try:  # tensors and plain containers only: a tampered file cannot run code while it loads
         state = torch.load(path / "training_state.pt", weights_only=True)
     except Exception as err:  # noqa: BLE001 (torch raises UnpicklingError or RuntimeError, by version)
-        raise UserError(f"{path / 'training_state.pt'}: not a plain tensor checkpoint (refused to unpickle "
+        raise TrainError(f"{path / 'training_state.pt'}: not a plain tensor checkpoint (refused to unpickle "
                         f"it: {str(err).splitlines()[0]}); resume=false or a new output_dir starts over") from err
     optimizer.load_state_dict(state["optimizer"])
     scheduler.load_state_dict(state["scheduler"])

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from eventvla.images import to_chw_float
 from eventvla.runtime.bundle import Bundle, load_bundle
 from eventvla.runtime.clock import Clock, make_clock
 from eventvla.runtime.loop import ChunkResult, Estimator, InferenceRequest, PolicyFn, Runtime
@@ -50,13 +51,6 @@ def _images_of(observation: Any) -> dict[str, Any]:
     if not images:
         raise ValueError("observation has no camera images (expected .images or observation.images.* keys)")
     return images
-
-
-def _chw_float(image: Any) -> torch.Tensor:
-    t = image if isinstance(image, torch.Tensor) else torch.as_tensor(np.asarray(image))
-    if t.ndim == 3 and t.shape[-1] == 3 and t.shape[0] != 3:
-        t = t.permute(2, 0, 1)
-    return t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
 
 
 def observation_frame(observation: Any, cameras: tuple[str, ...] | list[str], task: str | None = None) -> dict:
@@ -95,7 +89,7 @@ class BundleEstimator:
     def images(self, observation: Any) -> torch.Tensor:
         """(1, n_cams, 3, h, w) float [0, 1] in the bundle's camera order."""
         frame = observation_frame(observation, self.cameras)
-        return torch.stack([_chw_float(frame[c]) for c in self.cameras]).unsqueeze(0).to(self.device)
+        return torch.stack([to_chw_float(frame[c]) for c in self.cameras]).unsqueeze(0).to(self.device)
 
     def encode(self, observation: Any) -> torch.Tensor:
         with torch.no_grad():
@@ -171,7 +165,7 @@ class Controller:
         sched = build_scheduler(cfg, threshold)
         if hasattr(policy, "predict_chunk"):
             if sched.guided:
-                policy = policy.rtc(enabled=True, execution_horizon=cfg.execution_horizon)
+                policy = policy.rtc(enabled=True, execution_horizon=sched.execution_horizon)
             policy = policy_callable(policy, seed=seed, task=task)
         if isinstance(clock, str):
             clock = make_clock(clock, cfg.control_hz, pace=False)

@@ -43,12 +43,14 @@ class SchedulerConfig:
         horizon: Chunk length H (actions per chunk).
         delay_steps: Planned inference delay d in control steps (sim time: exactly this).
         gap_steps: Inference gap g in control steps; None = the scheduler's own default
-            (event: H - d; fixed_gap: 25; sync: H; dynamicvla: 0; rtc: 20).
+            (event: H - d; fixed_gap: 25; sync: H; dynamicvla: 0); rtc needs it (its preset,
+            ``conf/scheduler/rtc.yaml``, is the one source of RTC's d and g).
         beta: Decay of the blend weights.
         control_hz: Control rate.
         estimator_hz: Estimator rate; it runs every ``control_hz / estimator_hz`` control steps.
         consecutive: Evaluations in a row above the threshold that declare an event.
-        execution_horizon: RTC's execution horizon s (passed to lerobot's RTC).
+        execution_horizon: RTC's execution horizon s (passed to lerobot's RTC); None = g + d, the
+            actions executed from one request to the next.
     """
 
     name: str = "event"
@@ -59,7 +61,7 @@ class SchedulerConfig:
     control_hz: float = 30.0
     estimator_hz: float = 15.0
     consecutive: int = 2
-    execution_horizon: int = 28
+    execution_horizon: int | None = None
 
     @property
     def estimator_every(self) -> int:
@@ -170,7 +172,7 @@ class ChunkScheduler:
                 f"merge={self.merge_rule}, threshold={self.threshold})")
 
 
-_DEFAULT_GAP = {"fixed_gap": 25, "dynamicvla": 0, "rtc": 20}
+_DEFAULT_GAP = {"fixed_gap": 25, "dynamicvla": 0}
 
 
 def build_scheduler(cfg: SchedulerConfig, threshold: float | None = None) -> ChunkScheduler:
@@ -194,12 +196,16 @@ def build_scheduler(cfg: SchedulerConfig, threshold: float | None = None) -> Chu
     if cfg.name == "sync":
         return ChunkScheduler("sync", gap_steps=h if cfg.gap_steps is None else cfg.gap_steps,
                               merge_rule="blend", **common)
-    if cfg.name in ("fixed_gap", "dynamicvla", "rtc"):
+    if cfg.name in ("fixed_gap", "dynamicvla"):
         gap = _DEFAULT_GAP[cfg.name] if cfg.gap_steps is None else cfg.gap_steps
         rule: MergeRule = "blend" if cfg.name == "fixed_gap" else "drop_elapsed"
-        rtc = cfg.name == "rtc"
-        return ChunkScheduler(cfg.name, gap_steps=gap, merge_rule=rule, guided=rtc,
-                              execution_horizon=cfg.execution_horizon if rtc else None, **common)
+        return ChunkScheduler(cfg.name, gap_steps=gap, merge_rule=rule, **common)
+    if cfg.name == "rtc":
+        if cfg.gap_steps is None:
+            raise ValueError("scheduler 'rtc' needs gap_steps (its preset: conf/scheduler/rtc.yaml)")
+        horizon_s = cfg.gap_steps + d if cfg.execution_horizon is None else cfg.execution_horizon
+        return ChunkScheduler("rtc", gap_steps=cfg.gap_steps, merge_rule="drop_elapsed", guided=True,
+                              execution_horizon=horizon_s, **common)
     raise ValueError(f"unknown scheduler {cfg.name!r}; expected one of {SCHEDULER_NAMES}")
 
 

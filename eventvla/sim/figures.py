@@ -1,11 +1,9 @@
-"""Figures of the closed-loop benchmark and of the open-loop replay (matplotlib, Agg, PNG).
+"""Figures of the closed-loop benchmark (matplotlib, Agg, PNG).
 
 * :func:`aggregate_bars`: the aggregate stacked bar: per method, the full-task success of each
   setting stacked (0..100 % per setting), as in the paper's aggregate figure.
 * :func:`execution_horizon`: executed actions per chunk over time, one trial per method (the
   paper's execution-horizon figure); event-triggered chunks are marked.
-* :func:`score_timeline`: an event-score trace with the threshold line, trigger marks and
-  perturbation marks (the open-loop replay of a recorded episode).
 
 Usage:
     aggregate_bars(cells, methods, settings, "figures/aggregate.png")
@@ -14,7 +12,8 @@ Usage:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+
+from eventvla.plots import pyplot, save_png
 
 SETTING_COLOURS = {"static_obstacle": "#4C72B0", "dynamic_obstacle": "#DD8452", "moving_target": "#55A868",
                    "moving_target_static": "#8172B3"}
@@ -23,33 +22,13 @@ SETTING_LABELS = {"static_obstacle": "Task 1 static obstacle", "dynamic_obstacle
                   "moving_target": "Task 2 moving target", "moving_target_static": "Task 2 static target"}
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig: Any, path: Path | str) -> Path:
-    import io
-
-    from eventvla.io import atomic_write_bytes
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    _plt().close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
 def aggregate_bars(cells: dict[str, dict[str, dict]], methods: list[str], settings: list[str],
                    path: Path | str, chunk_source: str = "policy") -> Path:
     """Stacked full-task success (%) per method, one segment per setting, each segment labelled with
     its value; the y-axis ends just above the tallest stack."""
-    from eventvla.sim.replay import method_label
+    from eventvla.sim.methods import method_label
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(4.0, 0.9 * len(methods) + 1.5), 3.8))
     bottom = [0.0] * len(methods)
     for s in settings:
@@ -66,15 +45,15 @@ def aggregate_bars(cells: dict[str, dict[str, dict]], methods: list[str], settin
     ax.set_ylim(0, max(10.0, max(bottom, default=0.0)) * 1.25)
     ax.legend(fontsize=7, loc="upper left", ncol=2)
     ax.set_title(f"Aggregate full-task success ({chunk_source} chunks)", fontsize=9)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def execution_horizon(records: dict[str, dict], path: Path | str, chunk_source: str = "policy") -> Path:
     """Executed actions per chunk over time, one panel per method's trial: each chunk is a bar from its
     arrival to the next arrival whose height is the number of its actions that were executed."""
-    from eventvla.sim.replay import method_label
+    from eventvla.sim.methods import method_label
 
-    plt = _plt()
+    plt = pyplot()
     n = len(records)
     fig, axes = plt.subplots(n, 1, figsize=(6.5, 1.1 * n + 0.8), sharex=True, squeeze=False)
     for ax, (method, rec) in zip(axes[:, 0], records.items(), strict=True):
@@ -107,24 +86,4 @@ def execution_horizon(records: dict[str, dict], path: Path | str, chunk_source: 
     first = next(iter(records.values()))
     fig.suptitle(f"Executed actions per chunk ({first['setting']}, trial {first['trial']}, {chunk_source} chunks)",
                  fontsize=9)
-    return _save(fig, path)
-
-
-def score_timeline(times_s: list[float], scores: list[float], threshold: float | None,
-                   triggers_s: list[float], perturbations_s: list[float], path: Path | str,
-                   title: str = "") -> Path:
-    """Event score over time with the threshold, trigger marks (red) and perturbation marks (orange)."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 2.8))
-    ax.plot(times_s, scores, color="#1F77B4", linewidth=1, marker=".", markersize=2, label="event score")
-    if threshold is not None:
-        ax.axhline(threshold, color="#BCBD22", linestyle="--", linewidth=1, label=f"threshold {threshold:.3g}")
-    for i, t in enumerate(triggers_s):
-        ax.axvline(t, color="#D62728", linewidth=1, label="trigger" if i == 0 else None)
-    for i, t in enumerate(perturbations_s):
-        ax.axvline(t, color="#FF9F1C", linewidth=2, alpha=0.6, label="perturbation" if i == 0 else None)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("score")
-    ax.legend(fontsize=7, loc="upper right")
-    ax.set_title(title, fontsize=9)
-    return _save(fig, path)
+    return save_png(fig, path)

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eventvla.errors import UsageError
 from eventvla.sim.logs import EPOCH_NS, Message, is_complete, read_metadata, write_bag, write_mcap
 from eventvla.sim.scene import CONDITIONS, CONTROL_HZ, LAYOUTS, TASKS
 from eventvla.sim.teleop import REACTION_DELAY_S
@@ -111,7 +112,7 @@ def _choices(value: str, allowed: tuple[str, ...], key: str) -> tuple[str, ...]:
     if value == "all":
         return allowed
     if value not in allowed:
-        raise ValueError(f"config key '{key}': {value!r}, expected one of {(*allowed, 'all')}")
+        raise UsageError(f"config key '{key}': {value!r}, expected one of {(*allowed, 'all')}")
     return (value,)
 
 
@@ -134,7 +135,7 @@ def validate(cfg: RecordConfig) -> None:
             value = cfg
             for part in key.split("."):
                 value = getattr(value, part)
-            raise ValueError(f"config key '{key}': {value!r}, expected {expected}")
+            raise UsageError(f"config key '{key}': {value!r}, expected {expected}")
 
 
 def extensions(fmt: str) -> tuple[str, ...]:

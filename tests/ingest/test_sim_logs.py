@@ -70,10 +70,10 @@ def test_the_state_is_sampled_at_the_reference_cameras_image_stamp(sim_logs, cfg
 
 
 def test_an_unknown_state_at_is_a_usage_error(sim_logs, cfg_for):
-    from eventvla.cli.common import UserError
+    from eventvla.errors import UsageError
 
     path = sorted(sim_logs.rglob("*.mcap"))[0]
-    with pytest.raises(UserError, match="state_at"):
+    with pytest.raises(UsageError, match="state_at"):
         import_logs(cfg_for([path], "topic_map.state_at=image"))
 
 

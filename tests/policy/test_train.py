@@ -104,20 +104,20 @@ def _frames(root):
 
 
 def test_lora_without_a_base_is_refused(dataset, tmp_path):
-    from eventvla.cli.common import UserError
+    from eventvla.policy.train import TrainError
 
-    with pytest.raises(UserError, match="init_from"):
+    with pytest.raises(TrainError, match="init_from"):
         train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", "init_from=",
                                                     f"output_dir={tmp_path / 'x'}"]))
 
 
 def test_finetune_from_another_variant_fails_clearly(dataset, tmp_path):
-    from eventvla.cli.common import UserError
+    from eventvla.policy.train import TrainError
 
     base = tmp_path / "base"
     train(load_config("train_base", TrainConfig, [*FAST, f"dataset_root={dataset}", f"output_dir={base}",
                                                   "steps=1", "save_every=1"]))
-    with pytest.raises(UserError, match="variant is 'tiny', expected 'pi05'"):
+    with pytest.raises(TrainError, match="variant is 'tiny', expected 'pi05'"):
         train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", f"init_from={base}",
                                                     "policy=pi05", "policy.device=cpu", f"output_dir={tmp_path / 'f'}"]))
 
@@ -171,7 +171,7 @@ def test_random_shift_moves_content_and_is_training_only():
 def test_resume_refuses_a_tampered_training_state_without_running_it(dataset, tmp_path):
     import os
 
-    from eventvla.cli.common import UserError
+    from eventvla.policy.train import TrainError
 
     run = tmp_path / "base"
     args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", "steps=4", "save_every=2"]
@@ -195,6 +195,6 @@ def test_resume_refuses_a_tampered_training_state_without_running_it(dataset, tm
             return os.system, (f"touch {marker}",)
 
     torch.save({"optimizer": Payload()}, state)
-    with pytest.raises(UserError, match="training_state.pt: not a plain tensor checkpoint"):
+    with pytest.raises(TrainError, match="training_state.pt: not a plain tensor checkpoint"):
         train(load_config("train_base", TrainConfig, args))
     assert not marker.exists()

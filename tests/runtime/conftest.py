@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from eventvla.events.decoder import DecoderConfig, EventDecoder, save_decoder
+from eventvla.export import ExportConfig, export_bundle
 from eventvla.io import atomic_write_json
 from eventvla.policy.adapter import ABS_ACTION_STATS, build_policy, save_policy
 from eventvla.policy.variants import PolicyConfig
-from eventvla.runtime.bundle import ExportConfig, export_bundle
 
 NAMES = ["x", "y", "z", "gripper"]
 # 64 px cameras and a 56 px policy: the bundle must resize exactly like the policy does

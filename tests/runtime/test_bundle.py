@@ -10,28 +10,10 @@ import pytest
 import torch
 
 from eventvla.events.decoder import load_decoder
+from eventvla.export import ExportConfig, export_bundle
 from eventvla.policy.adapter import load_policy
-from eventvla.runtime.bundle import (
-    BUNDLE_JSON,
-    FORMAT_VERSION,
-    PARTS,
-    BundleError,
-    ExportConfig,
-    export_bundle,
-    load_bundle,
-    resize_with_pad,
-)
+from eventvla.runtime.bundle import BUNDLE_JSON, FORMAT_VERSION, PARTS, BundleError, load_bundle
 from eventvla.runtime.schedulers import SchedulerConfig
-
-
-@pytest.mark.parametrize("shape", [(64, 64), (128, 96), (56, 56), (30, 70)])
-def test_scripted_resize_equals_lerobots(shape):
-    from lerobot.policies.common.vla_utils import resize_with_pad_torch
-
-    x = torch.rand(3, 3, *shape)
-    ref = resize_with_pad_torch(x.permute(0, 2, 3, 1), 56, 56).permute(0, 3, 1, 2)
-    got = torch.jit.script(resize_with_pad)(x, 56, 56)
-    assert got.shape == ref.shape and torch.equal(got, ref)
 
 
 def test_bundle_layout_and_metadata(run_dir):
@@ -46,7 +28,11 @@ def test_bundle_layout_and_metadata(run_dir):
     assert meta["provenance"]["versions"]["torch"] == torch.__version__.split("+")[0] or \
         meta["provenance"]["versions"]["torch"] == torch.__version__
     assert meta["verification"]["max_abs_diff"] <= 1e-5
-    assert bundle.scheduler_config(name="fixed_gap") == SchedulerConfig(name="fixed_gap")
+    # another scheduler than the recorded one gets its preset as recorded from conf/scheduler at export
+    assert bundle.scheduler_config(name="fixed_gap") == SchedulerConfig(name="fixed_gap", gap_steps=25)
+    rtc = bundle.scheduler_config(name="rtc")
+    assert (rtc.delay_steps, rtc.gap_steps) == (8, 20) and meta["scheduler_presets"]["rtc"]["gap_steps"] == 20
+    assert bundle.scheduler_config(name="rtc", delay_steps=6).delay_steps == 6  # overrides win
     for part in PARTS.values():  # the metadata travels inside every TorchScript file too
         extra = {BUNDLE_JSON: ""}
         torch.jit.load(str(run_dir / "bundle" / part), _extra_files=extra)

@@ -12,13 +12,13 @@ from eventvla.runtime.api import observation_frame, policy_callable
 from eventvla.runtime.clock import SimClock
 from eventvla.runtime.loop import ChunkResult, InferenceRequest, Runtime
 from eventvla.runtime.schedulers import SchedulerConfig, build_scheduler
-from eventvla.sim.replay import METHODS
+from eventvla.sim.methods import METHODS, method_preset
 from eventvla.sim.world import World, WorldConfig
 
 
 def _held_after_first_inference(method: str, seed: int, hold_fn=None) -> tuple[bool, float]:
     """Runs ``method``'s scheduler until its first chunk arrives; (grasped, cube drop in m) then."""
-    cfg = SchedulerConfig(**METHODS[method])
+    cfg = SchedulerConfig(**method_preset(method))
     sched = build_scheduler(cfg, threshold=1e9 if cfg.name == "event" else None)
 
     def never_used(request: InferenceRequest) -> ChunkResult:

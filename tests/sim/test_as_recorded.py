@@ -4,9 +4,9 @@ import numpy as np
 from mcap_ros2.reader import read_ros2_messages
 
 from eventvla.ingest.messages import decode_image
+from eventvla.sim.closed_loop import AsRecorded
 from eventvla.sim.logs import Message, write_mcap
 from eventvla.sim.record import jpeg_bytes
-from eventvla.sim.replay import AsRecorded
 from eventvla.sim.world import World, WorldConfig
 
 

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from eventvla.cli import app
 from eventvla.sim.benchmark import BenchmarkConfig, benchmark, tables
-from eventvla.sim.replay import trial_path
+from eventvla.sim.trials import trial_path
 
 
 def tiny(run_dir, out, **kw):  # noqa: F811
@@ -80,7 +80,7 @@ def test_tables_have_the_papers_layout():
 def test_benchmark_cli_rejects_unknown_method(run_dir, tmp_path):  # noqa: F811
     res = CliRunner().invoke(app, ["benchmark", "--bundle", str(run_dir / "bundle"), "-o", str(tmp_path / "b"),
                                    "methods=[event,ours]"])
-    assert res.exit_code == 1 and "unknown method 'ours'" in res.output
+    assert res.exit_code == 2 and "unknown method 'ours'" in res.output
 
 
 def test_benchmark_refuses_an_uncalibrated_task_before_running(run_dir, tmp_path):  # noqa: F811

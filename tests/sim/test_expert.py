@@ -9,7 +9,8 @@ import pytest
 from replay_fixtures import run_dir  # noqa: F401  (session fixture)
 
 from eventvla.sim.benchmark import BenchmarkConfig, benchmark
-from eventvla.sim.replay import Replayer, trial_path
+from eventvla.sim.closed_loop import Replayer
+from eventvla.sim.trials import trial_path
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,12 @@ from replay_fixtures import run_dir  # noqa: F401  (session fixture)
 from typer.testing import CliRunner
 
 from eventvla.cli import app
-from eventvla.sim.openloop import ReplayLogConfig, replay_log
-from eventvla.sim.replay import METHODS, ReplayConfig, Replayer, replay, smoothness, trial_path
+from eventvla.events.openloop import ReplayLogConfig, replay_log
+from eventvla.runtime.schedulers import build_scheduler
+from eventvla.sim.closed_loop import Replayer, smoothness
+from eventvla.sim.methods import METHODS
+from eventvla.sim.replay import ReplayConfig, replay
+from eventvla.sim.trials import trial_path
 
 
 def bundle_with_threshold(run_dir, tmp_path, value):  # noqa: F811
@@ -61,7 +65,7 @@ def test_event_replay_is_driven_by_the_bundle_and_records_outcomes(run_dir, tmp_
 def test_trial_video_has_one_frame_per_step_with_the_strip(run_dir, tmp_path):  # noqa: F811
     import av
 
-    from eventvla.sim.replay import VideoOptions
+    from eventvla.sim.trials import VideoOptions
 
     rep = Replayer(run_dir / "bundle", run_dir / "finetune/final")
     path = tmp_path / "t.mp4"
@@ -90,11 +94,12 @@ def test_replay_resumes_and_refuses_other_parameters(run_dir, tmp_path):  # noqa
 
 def test_methods_map_to_the_papers_schedulers(run_dir):  # noqa: F811
     from eventvla.runtime.bundle import load_bundle
-    from eventvla.sim.replay import scheduler_for
+    from eventvla.sim.methods import scheduler_for
 
     bundle = load_bundle(run_dir / "bundle")
     got = {m: scheduler_for(bundle, m) for m in METHODS}
-    assert got["rtc"].delay_steps == 8 and got["rtc"].gap_steps == 20 and got["rtc"].execution_horizon == 28
+    assert got["rtc"].delay_steps == 8 and got["rtc"].gap_steps == 20
+    assert build_scheduler(got["rtc"]).execution_horizon == 28  # s = g + d
     assert [got[f"gap{g}"].gap_steps for g in (0, 5, 25, 45)] == [0, 5, 25, 45]
     assert got["event"].delay_steps == 5 and got["event"].horizon == 50 and got["dynamicvla"].gap_steps == 0
     assert scheduler_for(bundle, "gap5", delay_steps=7).delay_steps == 7
@@ -121,7 +126,7 @@ def test_replay_cli_reports_and_rejects_bad_input(run_dir, tmp_path):  # noqa: F
     rec = json.loads(trial_path(out / "trials", "rtc", "moving_target", 0).read_text())
     assert rec["accounting"]["initial_wait_ticks"] == 8 and rec["scheduler"]["execution_horizon"] == 28
     res = runner.invoke(app, [*args[:-2], "method=ours"])
-    assert res.exit_code == 1 and "unknown method 'ours'" in res.output
+    assert res.exit_code == 2 and "unknown method 'ours'" in res.output
     res = runner.invoke(app, ["replay", "--bundle", str(tmp_path / "none"), "--output", str(tmp_path / "x")])
     assert res.exit_code == 1 and "bundle" in res.output
 

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from eventvla.errors import UsageError
+
 LOG_FORMAT = "eventvla.replay_log/1"
 
 
@@ -109,10 +111,10 @@ def _load_episode(dataset_root: Path, episode: int | None) -> tuple[list[dict], 
     if episode is None:
         dynamic = [i for i, e in sorted(infos.items()) if e.condition == "dynamic"]
         if not dynamic:
-            raise ValueError(f"{dataset_root}/meta/eventvla_episodes.jsonl: no dynamic episode; set episode=")
+            raise UsageError(f"{dataset_root}/meta/eventvla_episodes.jsonl: no dynamic episode; set episode=")
         episode = dynamic[0]
     if episode not in infos:
-        raise ValueError(f"config key 'episode': {episode} is not in {dataset_root} (episodes {sorted(infos)})")
+        raise UsageError(f"config key 'episode': {episode} is not in {dataset_root} (episodes {sorted(infos)})")
     dataset = lerobot_dataset(f"local/{dataset_root.name}", root=dataset_root)
     start, stop = episode_ranges(dataset)[episode]
     frames = [dataset[i] for i in range(start, stop)]
@@ -123,13 +125,12 @@ def replay_log(cfg: ReplayLogConfig) -> dict[str, Any]:
     """``eventvla replay-log``: scores one recorded episode and writes its JSON and PNG.
 
     Raises:
-        ValueError: Unknown episode, no dynamic episode, or an uncalibrated task (message names the key).
+        UsageError: Unknown episode or no dynamic episode (the message names the key).
+        BundleError: an uncalibrated task.
     """
     from eventvla.config import save_resolved
-    from eventvla.io import atomic_write_json
+    from eventvla.io import atomic_write_json, rounded
     from eventvla.runtime.bundle import load_bundle
-    from eventvla.sim.figures import score_timeline
-    from eventvla.sim.replay import rounded
 
     bundle = load_bundle(cfg.bundle_dir)
     root = Path(cfg.dataset)
@@ -171,3 +172,25 @@ def open_loop_report(records: dict, perturbation_frames: list[int], kinds: list[
     return {"threshold": threshold, "scores": scores, "triggers": triggers, "gap_starts_s": gaps,
             "perturbations": perts, "detected": sum(p["detected_after_s"] is not None for p in perts),
             "unmatched_triggers": len(unmatched), "frames": len(ticks)}
+
+
+def score_timeline(times_s: list[float], scores: list[float], threshold: float | None,
+                   triggers_s: list[float], perturbations_s: list[float], path: Path | str,
+                   title: str = "") -> Path:
+    """Event score over time with the threshold, trigger marks (red) and perturbation marks (orange)."""
+    from eventvla.plots import pyplot, save_png
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 2.8))
+    ax.plot(times_s, scores, color="#1F77B4", linewidth=1, marker=".", markersize=2, label="event score")
+    if threshold is not None:
+        ax.axhline(threshold, color="#BCBD22", linestyle="--", linewidth=1, label=f"threshold {threshold:.3g}")
+    for i, t in enumerate(triggers_s):
+        ax.axvline(t, color="#D62728", linewidth=1, label="trigger" if i == 0 else None)
+    for i, t in enumerate(perturbations_s):
+        ax.axvline(t, color="#FF9F1C", linewidth=2, alpha=0.6, label="perturbation" if i == 0 else None)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("score")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.set_title(title, fontsize=9)
+    return save_png(fig, path)

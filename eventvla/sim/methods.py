@@ -1,0 +1,103 @@
+"""The names of the simulated comparison: methods, settings, stages, chunk sources.
+
+A *method* is one of the paper's schedulers with its preset: the parameters come from
+``conf/scheduler/<name>.yaml`` (the one source of each preset, e.g. RTC's d = 8, g = 20), and a
+method adds only what tells it apart (the fixed gaps' ``gap_steps``). A *setting* is a task and
+a perturbation condition of the world. Replay, benchmark, figures and the report read these names
+from here.
+
+Usage:
+    check_names(["event", "gap5"], ["dynamic_obstacle"])
+    sched = scheduler_for(bundle, "rtc")          # the bundle's H, d, rates with RTC's preset
+    method_label("rtc", chunk_source="expert")   # "RTC (schedule only, no guidance)"
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+from eventvla.errors import UsageError
+
+#: method -> (scheduler preset in ``conf/scheduler/``, the method's own fields over the preset).
+_METHOD_PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
+    "sync": ("sync", {}),
+    "dynamicvla": ("dynamicvla", {}),
+    "rtc": ("rtc", {}),
+    "gap0": ("fixed_gap", {"gap_steps": 0}),
+    "gap5": ("fixed_gap", {"gap_steps": 5}),
+    "gap25": ("fixed_gap", {"gap_steps": 25}),
+    "gap45": ("fixed_gap", {"gap_steps": 45}),
+    "event": ("event", {}),
+    # the event scheduler triggered by the world's own perturbation messages (an upper bound of the
+    # learned estimator; eventvla.sim.expert.PerturbationOracle)
+    "event_oracle": ("event", {}),
+}
+#: Methods whose estimator is the world's perturbation oracle instead of the bundle's decoder.
+ORACLE_METHODS: tuple[str, ...] = ("event_oracle",)
+METHOD_LABELS = {"sync": "Synchronous", "dynamicvla": "DynamicVLA", "rtc": "RTC", "gap0": "Fixed g=0",
+                 "gap5": "Fixed g=5", "gap25": "Fixed g=25", "gap45": "Fixed g=45", "event": "Ours (event)",
+                 "event_oracle": "Event oracle"}
+#: Where a chunk comes from: the fine-tuned policy, or the scripted teleoperator (eventvla.sim.expert).
+CHUNK_SOURCES: tuple[str, ...] = ("policy", "expert")
+#: The paper's three evaluation settings, and Task 2 without the plate moving: (task, condition).
+SETTINGS: dict[str, tuple[str, str]] = {
+    "static_obstacle": ("pick_place", "static"),
+    "dynamic_obstacle": ("pick_place", "dynamic"),
+    "moving_target": ("moving_target", "dynamic"),
+    "moving_target_static": ("moving_target", "static"),
+}
+STAGES = ("pick", "avoid", "place", "full")
+
+
+@functools.cache
+def _preset(name: str) -> dict[str, Any]:
+    """``conf/scheduler/<name>.yaml`` as a dict (comments dropped)."""
+    from omegaconf import OmegaConf
+
+    from eventvla.config import CONF_DIR
+
+    path = CONF_DIR / "scheduler" / f"{name}.yaml"
+    if not path.is_file():
+        raise UsageError(f"{path}: missing; the scheduler preset of method(s) using '{name}'")
+    return dict(OmegaConf.to_container(OmegaConf.load(path)))
+
+
+def method_preset(method: str) -> dict[str, Any]:
+    """The ``SchedulerConfig`` fields of ``method``: its scheduler's preset with the method's own fields."""
+    check_names([method], [])
+    scheduler, own = _METHOD_PRESETS[method]
+    return {**_preset(scheduler), **own}
+
+
+#: The methods, in the paper's table order (their scheduler fields: :func:`method_preset`).
+METHODS: tuple[str, ...] = tuple(_METHOD_PRESETS)
+
+
+def method_label(method: str, chunk_source: str = "policy") -> str:
+    """The table/figure label of a method; an expert RTC row says it runs RTC's schedule unguided."""
+    if chunk_source == "expert" and _METHOD_PRESETS[method][0] == "rtc":
+        return "RTC (schedule only, no guidance)"
+    return METHOD_LABELS[method]
+
+
+def check_names(methods: list[str] | tuple[str, ...], settings: list[str] | tuple[str, ...],
+                chunk_source: str = "policy") -> None:
+    """Raises UsageError naming the unknown method, setting or chunk source and the allowed ones."""
+    if chunk_source not in CHUNK_SOURCES:
+        raise UsageError(f"config key 'chunk_source': unknown source {chunk_source!r}; expected one of "
+                         f"{list(CHUNK_SOURCES)}")
+    for m in methods:
+        if m not in _METHOD_PRESETS:
+            raise UsageError(f"config key 'method(s)': unknown method {m!r}; expected one of {list(METHODS)}")
+    for s in settings:
+        if s not in SETTINGS:
+            raise UsageError(f"config key 'setting(s)': unknown setting {s!r}; expected one of {list(SETTINGS)}")
+
+
+def scheduler_for(bundle: Any, method: str, delay_steps: int | None = None):
+    """The ``SchedulerConfig`` of ``method``: the bundle's recorded parameters with the method's preset."""
+    overrides = method_preset(method)
+    if delay_steps is not None:
+        overrides["delay_steps"] = int(delay_steps)
+    return bundle.scheduler_config(**overrides)
