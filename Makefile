@@ -21,8 +21,10 @@ test: env
 test-slow: env
 	$(PY) -m pytest -m "slow" -q
 
+## Ruff, then the import contracts of pyproject.toml ([tool.importlinter]).
 lint: env
 	.venv/bin/ruff check eventvla tests benchmarks pipelines
+	.venv/bin/lint-imports
 
 ## The embedded pipeline on the default preset (see pipelines/README.md).
 demo: env

@@ -42,6 +42,7 @@ from eventvla.events.shards import (
     ranks_done,
 )
 from eventvla.io import atomic_write_json, is_done
+from eventvla.keys import ACTION
 
 RUN_FILE = "run.json"
 SEED_RULE = "int.from_bytes(blake2b(f'{seed}:{episode}:{anchor}', digest_size=8), 'little') >> 1"
@@ -145,7 +146,7 @@ def episode_ranges(dataset) -> dict[int, tuple[int, int]]:
 
 def episode_actions(dataset, start: int, stop: int) -> np.ndarray:
     """(T, action_dim) demonstrated actions of one episode, in robot units."""
-    return np.asarray(dataset.hf_dataset.with_format("numpy", columns=["action"])[start:stop]["action"],
+    return np.asarray(dataset.hf_dataset.with_format("numpy", columns=[ACTION])[start:stop][ACTION],
                       dtype=np.float32)
 
 

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from eventvla.errors import UsageError
+from eventvla.keys import ACTION
 
 LOG_FORMAT = "eventvla.replay_log/1"
 
@@ -97,7 +98,7 @@ def score_episode(bundle: Any, frames: list[Any], actions: np.ndarray, threshold
 
     # before the first chunk the robot holds the command it was recorded executing
     runtime = Runtime(build_scheduler(cfg, threshold), recorded_chunk, BundleEstimator(bundle), SimClock(cfg.control_hz),
-                      hold_fn=lambda frame: np.asarray(frame["action"], np.float32))
+                      hold_fn=lambda frame: np.asarray(frame[ACTION], np.float32))
     result = run_episode(RecordedEpisode(frames), runtime, max_steps=len(frames))
     return {"scheduler": cfg, "records": result.records}
 

@@ -50,6 +50,7 @@ from torch.nn import functional as F  # noqa: N812
 from eventvla.errors import InputError
 from eventvla.images import scripted_resize_with_pad, to_chw_float
 from eventvla.io import atomic_write_json
+from eventvla.keys import image_keys
 from eventvla.policy.tokenizer import shipped_tokenizer_dir
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
 
@@ -139,7 +140,7 @@ def _resolve_device(device: str) -> str:
 
 def _lerobot_config(spec: VariantSpec, pcfg: PolicyConfig, features: dict[str, Any], device: str) -> PI05Config:
     """The PI05Config for a variant and the dataset's features (``{key: {"shape", "names"}}``)."""
-    cams = [k for k in features if k.startswith("observation.images.")]
+    cams = image_keys(features)
     if not cams or OBS_STATE not in features or ACTION not in features:
         raise ValueError(f"features {sorted(features)}: need observation.images.*, {OBS_STATE} and {ACTION}")
 
@@ -538,7 +539,7 @@ def _as_tensor_stats(stats: dict | None) -> dict | None:
 
 
 def _json_features(features: dict[str, Any]) -> dict[str, Any]:
-    keep = [k for k in features if k.startswith("observation.images.") or k in (OBS_STATE, ACTION)]
+    keep = [*image_keys(features), *(k for k in features if k in (OBS_STATE, ACTION))]
     return {k: {"shape": [int(x) for x in features[k]["shape"]], "names": features[k].get("names")} for k in keep}
 
 

@@ -20,10 +20,10 @@ import numpy as np
 
 from eventvla.episodes import read_episode_infos
 from eventvla.errors import MissingInputError
+from eventvla.keys import ACTION, STATE, TASK
 
 SELECTIONS = ("static", "dynamic", "all")
 #: Keys of a dataset item that the policy uses (the rest, e.g. stamps, stays out of batches).
-STATE, ACTION = "observation.state", "action"
 
 
 def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple[int, ...] = ()) -> list[int]:
@@ -132,5 +132,5 @@ def _quantile_stats(x: np.ndarray) -> dict[str, np.ndarray]:
 
 def batch_for_policy(item_batch: dict[str, Any], cameras: tuple[str, ...]) -> dict[str, Any]:
     """The keys of a collated dataset batch that the pre-processor needs."""
-    keep = (*cameras, STATE, ACTION, "task")
+    keep = (*cameras, STATE, ACTION, TASK)
     return {k: item_batch[k] for k in keep if k in item_batch}

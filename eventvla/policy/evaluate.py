@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from eventvla.episodes import read_episode_infos
+from eventvla.keys import ACTION
 
 
 def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_stride: int = 10,
@@ -103,7 +104,7 @@ def _score(policy, root, episodes, stride, batch_size):
     ds = open_dataset(root, episodes, policy.chunk_size)
     table = arrow_table(ds.hf_dataset)
     ep_col, frame_col = column_array(table, "episode_index"), column_array(table, "frame_index")
-    action_col = column_array(table, "action").astype(np.float32)
+    action_col = column_array(table, ACTION).astype(np.float32)
     todo = []
     for ep in episodes:
         rows = np.flatnonzero(ep_col == ep)
@@ -117,7 +118,7 @@ def _score(policy, root, episodes, stride, batch_size):
         items = [ds[r] for _, _, r, _ in part]
         out = policy.predict_chunk(policy.make_batch(items),
                                    policy.flow_noise([ep * 100_003 + j for ep, j, _, _ in part]))
-        demo = torch.stack([it["action"] for it in items]).float()
+        demo = torch.stack([it[ACTION] for it in items]).float()
         hold = torch.as_tensor(np.stack([cmd for *_, cmd in part]))[:, None, :].expand_as(demo)
         for (ep, j, _, _), d, p, h in zip(part, demo, out.actions.float(), hold, strict=True):
             yield {"episode": ep, "anchor": j, **_errors(policy, d, p, "policy", xyz), **_errors(policy, d, h, "hold", xyz)}

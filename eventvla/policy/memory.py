@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from eventvla.policy.data import ACTION
+from eventvla.keys import ACTION
 
 
 def arrow_table(hf_dataset: Any) -> Any:

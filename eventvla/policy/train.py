@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from eventvla.errors import InputError
+from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.variants import PolicyConfig
 
@@ -289,7 +290,7 @@ def train(cfg: TrainConfig) -> Path:
 def _feature_mismatch(handle, features: dict) -> str:
     """Why the base's state/action spaces differ from the dataset's ('' when they match)."""
     base = handle.metadata.get("features", {})
-    for key in ("observation.state", "action"):
+    for key in (STATE, ACTION):
         want, have = features.get(key, {}), base.get(key, {})
         if list(want.get("shape", ())) != list(have.get("shape", ())) or want.get("names") != have.get("names"):
             return (f"has {key} shape {have.get('shape')} names {have.get('names')}, the dataset "

@@ -36,18 +36,17 @@ import numpy as np
 import torch
 
 from eventvla.images import to_chw_float
+from eventvla.keys import IMAGE_PREFIX, STATE, camera_name
 from eventvla.runtime.bundle import Bundle, load_bundle
 from eventvla.runtime.clock import Clock, make_clock
 from eventvla.runtime.loop import ChunkResult, Estimator, InferenceRequest, PolicyFn, Runtime
 from eventvla.runtime.schedulers import SchedulerConfig, build_scheduler
 
-CAMERA_PREFIX = "observation.images."
-
 
 def _images_of(observation: Any) -> dict[str, Any]:
     images = getattr(observation, "images", None)
     if images is None and isinstance(observation, dict):
-        images = {k[len(CAMERA_PREFIX):]: v for k, v in observation.items() if k.startswith(CAMERA_PREFIX)}
+        images = {camera_name(k): v for k, v in observation.items() if k.startswith(IMAGE_PREFIX)}
     if not images:
         raise ValueError("observation has no camera images (expected .images or observation.images.* keys)")
     return images
@@ -58,14 +57,14 @@ def observation_frame(observation: Any, cameras: tuple[str, ...] | list[str], ta
     images = _images_of(observation)
     frame: dict[str, Any] = {}
     for cam in cameras:
-        short = cam[len(CAMERA_PREFIX):] if cam.startswith(CAMERA_PREFIX) else cam
+        short = camera_name(cam)
         if short not in images:
             raise KeyError(f"observation lacks camera {short!r} (has {sorted(images)}); the policy needs {list(cameras)}")
         frame[cam] = images[short]
     state = getattr(observation, "state", None)
     if state is None and isinstance(observation, dict):
-        state = observation.get("observation.state", observation.get("state"))
-    frame["observation.state"] = np.asarray(state, dtype=np.float32)
+        state = observation.get(STATE, observation.get("state"))
+    frame[STATE] = np.asarray(state, dtype=np.float32)
     instruction = getattr(observation, "instruction", None)
     if instruction is None and isinstance(observation, dict):
         instruction = observation.get("task", observation.get("instruction"))

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 from eventvla.runtime.blending import MergeRule
+from eventvla.runtime.trigger import EventTrigger
 
 SCHEDULER_NAMES: tuple[str, ...] = ("event", "fixed_gap", "sync", "dynamicvla", "rtc")
 CAUSES: tuple[str, ...] = ("initial", "gap", "event")
@@ -144,10 +145,6 @@ class ChunkScheduler:
     def reset(self) -> None:
         if self.uses_estimator:
             if self._trigger is None:
-                # the two-consecutive rule is the events package's one piece of code, shared with
-                # the offline calibration
-                from eventvla.events.trigger import EventTrigger
-
                 self._trigger = EventTrigger(self.threshold, count=self.consecutive)
             self._trigger.reset()
         self._event = False

@@ -23,16 +23,40 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from eventvla.errors import InputError
 from eventvla.io import rounded
 from eventvla.sim.methods import ORACLE_METHODS, SETTINGS, STAGES, check_names, scheduler_for
-from eventvla.sim.trials import ReplayError, VideoOptions
 
 TRIAL_FORMAT = "eventvla.replay_trial/1"
+
+
+class ReplayError(InputError):
+    """A bundle, policy or trial folder that the closed-loop trials cannot use (the message names it)."""
+
+
+@dataclass(frozen=True)
+class VideoOptions:
+    """The optional mp4 per trial.
+
+    Attributes:
+        enabled: Write ``videos/<method>/<setting>/trial_<i>.mp4``.
+        trials: Only the first this many trials of each (method, setting) get a video.
+        size: Pixels of the (upscaled) scene camera in the video.
+        strip_px: Height of the score strip under the frame.
+        crf: H.264 quality.
+    """
+
+    enabled: bool = False
+    trials: int = 1
+    size: int = 256
+    strip_px: int = 64
+    crf: int = 23
 
 
 def smoothness(actions: np.ndarray, control_hz: float = 30.0) -> dict[str, float | None]:

@@ -25,34 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from eventvla.errors import InputError
 from eventvla.io import rounded
+from eventvla.sim.closed_loop import Replayer, ReplayError, VideoOptions
 from eventvla.sim.methods import SETTINGS, STAGES
 
+__all__ = ["ReplayError", "TrialJob", "TrialSettings", "VideoOptions", "fingerprint", "pending", "run_jobs",
+           "success_summary", "trial_path", "write_summary"]
+
 RESULTS_FORMAT = "eventvla.benchmark/1"
-
-
-class ReplayError(InputError):
-    """A bundle, policy or trial folder that the closed-loop trials cannot use (the message names it)."""
-
-
-@dataclass(frozen=True)
-class VideoOptions:
-    """The optional mp4 per trial.
-
-    Attributes:
-        enabled: Write ``videos/<method>/<setting>/trial_<i>.mp4``.
-        trials: Only the first this many trials of each (method, setting) get a video.
-        size: Pixels of the (upscaled) scene camera in the video.
-        strip_px: Height of the score strip under the frame.
-        crf: H.264 quality.
-    """
-
-    enabled: bool = False
-    trials: int = 1
-    size: int = 256
-    strip_px: int = 64
-    crf: int = 23
 
 
 @dataclass(frozen=True)
@@ -161,8 +141,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(cfg: TrialSettings) -> None:
-    from eventvla.sim.closed_loop import Replayer
-
     _WORKER["replayer"] = Replayer(cfg.bundle_dir, cfg.policy_dir, device=cfg.device, threads=cfg.threads,
                                    render_size=cfg.render_size, chunk_source=cfg.chunk_source)
 
