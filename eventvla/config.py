@@ -17,7 +17,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-CONF_DIR = Path(os.environ.get("EVENTVLA_CONF_DIR", Path(__file__).resolve().parents[1] / "conf"))
+# eventvla/conf links to the checkout's conf/ and is the shipped copy in an installed wheel.
+CONF_DIR = Path(os.environ.get("EVENTVLA_CONF_DIR", Path(__file__).resolve().parent / "conf"))
 
 
 #: Name under which the command's dataclass is stored in Hydra's ConfigStore; every primary YAML
@@ -58,13 +59,56 @@ def load_config[T](command: str, schema: type[T], overrides: list[str] | tuple[s
     node = OmegaConf.structured(schema)
     _writable(node)  # frozen dataclasses give read-only nodes, which Hydra cannot merge into
     ConfigStore.instance().store(name=SCHEMA_DEFAULT, node=node)
+    overrides = [_group_file(o, schema) for o in overrides]
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
-            composed = compose(config_name=command, overrides=list(overrides))
+            composed = compose(config_name=command, overrides=overrides)
         _writable(composed)  # dict-valued fields come back read-only from Hydra's merge
         return OmegaConf.to_object(composed)
     except (HydraException, OmegaConfBaseException) as err:
         raise ConfigError(f"config '{command}': {_describe(err)}") from err
+
+
+def _group_file(override: str, schema: type) -> str:
+    """``group=path/to/file.yaml`` -> ``group=<name>`` of that file, validated and registered in Hydra's
+    ConfigStore, so that a preset (e.g. a topic map) can live outside ``conf/``; others pass unchanged.
+
+    A value is a path when it ends in ``.yaml``/``.yml`` or holds a ``/``; a name stays a preset of
+    ``conf/<group>/``. Later overrides (``group.key=value``) apply on top of the file.
+    """
+    import hashlib
+    import typing
+
+    import yaml
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    key, sep, value = override.partition("=")
+    group = key.lstrip("+~")
+    if not sep or "." in group or not (CONF_DIR / group).is_dir():
+        return override
+    value = value.strip().strip("'\"")
+    if not (value.endswith((".yaml", ".yml")) or "/" in value):
+        return override
+    path = Path(value).expanduser()
+    presets = sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+    if not path.is_file():
+        raise ConfigError(f"{group}={value}: no such file {path.resolve()} (expected a YAML file, or a "
+                          f"preset name from {CONF_DIR / group}: {', '.join(presets)})")
+    try:
+        loaded = OmegaConf.load(path)
+        field_type = typing.get_type_hints(schema).get(group)
+        if dataclasses.is_dataclass(field_type):  # check the file on its own, so the error names it
+            node = OmegaConf.structured(field_type)
+            _writable(node)
+            OmegaConf.merge(node, loaded)
+    except (OmegaConfBaseException, yaml.YAMLError, ValueError) as err:
+        raise ConfigError(f"{path}: not a valid {group} file: {_describe(err)}") from err
+    from hydra.core.config_store import ConfigStore
+
+    name = f"file-{path.stem}-{hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:8]}"
+    ConfigStore.instance().store(group=group, name=name, node=loaded)
+    return f"{key}={name}"
 
 
 def _writable(node: Any) -> None:
