@@ -2,9 +2,10 @@
 
 lerobot picks its video decoder by importing torchcodec; where the system has no FFmpeg shared
 libraries that import fails and prints its loading traceback (about 100 lines, per process) before
-lerobot falls back to PyAV. :func:`video_backend` decides without importing torchcodec, and the HF
-``datasets`` per-operation progress bars (one "Map" bar per saved episode) are turned off: eventvla's
-stages show one progress bar of their own.
+lerobot falls back to PyAV. :func:`video_backend` decides without importing torchcodec; the HF
+``datasets`` per-operation progress bars (one "Map" bar per saved episode) are turned off, and the
+video encoder's info lines too (errors stay visible): eventvla's stages show one progress bar of
+their own.
 
 Usage:
     from eventvla.lerobot_datasets import lerobot_dataset
@@ -29,9 +30,16 @@ def video_backend() -> str:
 
 
 def _quiet() -> None:
+    """HF datasets' per-operation bars off; the AV1 encoder's banner (SVT-AV1 prints about 20 info
+    lines per video) and FFmpeg's info notes (the mp4 muxer's "moving the moov atom") down to errors."""
+    import os
+
+    import av
     import datasets
 
     datasets.disable_progress_bars()
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 reads it when an encoder starts: 1 = errors only
+    av.logging.set_libav_level(av.logging.ERROR)  # FFmpeg's own printer, which lerobot restores after encoding
 
 
 def lerobot_dataset(repo_id: str, root: Path | str, **kwargs: Any) -> Any:

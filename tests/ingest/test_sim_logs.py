@@ -78,18 +78,21 @@ def test_an_unknown_state_at_is_a_usage_error(sim_logs, cfg_for):
 
 
 def test_a_normal_import_prints_one_result_line_and_no_traceback(sim_logs, tmp_path):
-    """The CLI in a subprocess, as a user runs it: no torchcodec loading traceback (the video backend is
-    pinned without importing it where FFmpeg is missing), no per-episode "Map" bars, the result line."""
+    """The CLI in a subprocess, as a user runs it, with the default video encoding: no torchcodec
+    loading traceback (the video backend is pinned without importing it where FFmpeg is missing), no
+    per-episode "Map" bars, no AV1 encoder banner or FFmpeg info notes; the result line last."""
     import os
     import subprocess
     import sys
     from pathlib import Path
 
     exe = Path(sys.executable).with_name("eventvla")
-    res = subprocess.run([str(exe), "import-logs", str(sim_logs), "--output", str(tmp_path / "ds"), "use_videos=false",
-                          "workers=1"], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    res = subprocess.run([str(exe), "import-logs", str(sim_logs), "--output", str(tmp_path / "ds"), "workers=1"],
+                         capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert res.returncode == 0, res.stderr[-2000:]
-    for noise in ("Traceback", "libtorchcodec", "Map:"):
+    assert list((tmp_path / "ds" / "videos").rglob("*.mp4"))  # the encoder did run
+    for noise in ("Traceback", "libtorchcodec", "Map:", "Svt[", "moov atom"):
         assert noise not in res.stderr and noise not in res.stdout, noise
-    assert res.stdout.strip().splitlines()[-1].startswith("imported 2 episode(s)")
+    assert res.stderr.strip() == "", res.stderr[-2000:]  # no tty: no bar; nothing went wrong: nothing to say
+    assert res.stdout.strip().splitlines() == [res.stdout.strip()]
+    assert res.stdout.startswith("imported 2 episode(s)")
