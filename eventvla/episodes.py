@@ -12,6 +12,7 @@ Usage:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from dataclasses import dataclass, field
@@ -21,6 +22,12 @@ from eventvla.io import atomic_write_text
 
 SIDECAR = Path("meta") / "eventvla_episodes.jsonl"
 CONDITIONS = ("static", "dynamic")
+#: Per-frame data columns that carry the episode's condition (int8 index into CONDITIONS) and task
+#: name (string): lerobot's dataset tools keep data columns (not the sidecar), so the sidecar is
+#: rebuilt from them when it is missing.
+CONDITION_COLUMN = "episode.condition"
+TASK_COLUMN = "episode.task"
+PERTURBATION_COLUMN = "event.perturbation"
 
 
 @dataclass(frozen=True)
@@ -60,18 +67,24 @@ def write_episode_infos(root: Path | str, infos: list[EpisodeInfo]) -> Path:
 
 
 def read_episode_infos(root: Path | str) -> list[EpisodeInfo]:
-    """Reads the sidecar of the dataset at ``root``.
+    """Reads the sidecar of the dataset at ``root``, rebuilding it from the data columns when missing.
+
+    A dataset edited by lerobot's tools (``lerobot-edit-dataset --operation.type=delete_episodes``)
+    has no sidecar but keeps the ``episode.condition`` / ``episode.task`` / ``event.perturbation``
+    columns: the sidecar is rebuilt from them (and written, where the dataset is writable).
 
     Raises:
-        FileNotFoundError: the dataset has no sidecar (it was not written by ``eventvla import-logs``),
-            so the static/dynamic condition of its episodes is unknown.
+        FileNotFoundError: the dataset has neither the sidecar nor the ``episode.condition`` column
+            (it was not written by ``eventvla import-logs``), so the static/dynamic condition of its
+            episodes is unknown.
         ValueError: a line is malformed; the message names the file, the line and the field.
     """
     path = Path(root) / SIDECAR
     if not path.is_file():
-        raise FileNotFoundError(
-            f"{path}: missing. The dataset has no per-episode condition (static/dynamic); "
-            "import it with `eventvla import-logs` or write the sidecar (see data/README.md).")
+        infos = infos_from_columns(root)
+        with contextlib.suppress(OSError):  # a read-only dataset: the rebuilt infos still serve this process
+            write_episode_infos(root, infos)
+        return infos
     infos = []
     names = {f.name for f in dataclasses.fields(EpisodeInfo)}
     for lineno, line in enumerate(path.read_text().splitlines(), 1):
@@ -87,4 +100,62 @@ def read_episode_infos(root: Path | str) -> list[EpisodeInfo]:
             infos.append(EpisodeInfo(**raw))
         except (TypeError, ValueError) as err:
             raise ValueError(f"{path}:{lineno}: {err}") from err
+    return infos
+
+
+def infos_from_columns(root: Path | str) -> list[EpisodeInfo]:
+    """The episode infos of the dataset at ``root`` from its per-frame columns and lerobot's task table.
+
+    What the columns cannot give: perturbation kinds (``"unknown"``), the source log (``""``) and the
+    import statistics (``summary`` says ``{"rebuilt_from_columns": true}``).
+
+    Raises:
+        FileNotFoundError: no ``episode.condition`` column (see :func:`read_episode_infos`).
+        ValueError: an episode whose condition or task changes between frames, or an unknown code.
+    """
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    files = sorted((root / "data").rglob("*.parquet"))
+    schema = pq.read_schema(files[0]) if files else None
+    if schema is None or CONDITION_COLUMN not in schema.names:
+        raise FileNotFoundError(
+            f"{root / SIDECAR}: missing, and {root / 'data'} has no {CONDITION_COLUMN!r} column: the dataset "
+            "has no per-episode condition (static/dynamic); import it with `eventvla import-logs` or write "
+            "the sidecar (see data/README.md).")
+    wanted = [c for c in ("episode_index", "frame_index", "task_index", CONDITION_COLUMN, TASK_COLUMN,
+                          PERTURBATION_COLUMN) if c in schema.names]
+    table = pa.concat_tables([pq.read_table(f, columns=wanted) for f in files])
+    tasks = pq.read_table(root / "meta" / "tasks.parquet").to_pylist()
+    instruction = {int(t["task_index"]): str(t["task"]) for t in tasks}  # lerobot writes the task as a column
+    infos = []
+    episodes = np.asarray(table["episode_index"])
+    for e in np.unique(episodes):
+        rows = table.filter(pc.equal(table["episode_index"], int(e)))
+        where = f"{root / 'data'}: episode {int(e)}"
+        fields = {}
+        for column, out in ((CONDITION_COLUMN, "condition"), (TASK_COLUMN, "task"), ("task_index", "instruction")):
+            if column not in rows.column_names:  # a dataset of an older import: no task column
+                fields[out] = ""
+                continue
+            values = rows[column].unique().to_pylist()
+            if len(values) != 1:
+                raise ValueError(f"{where}: column {column!r} changes within the episode ({values}), "
+                                 "expected one value per episode")
+            fields[out] = values[0]
+        if not 0 <= fields["condition"] < len(CONDITIONS):
+            raise ValueError(f"{where}: {CONDITION_COLUMN}={fields['condition']}, expected an index into "
+                             f"{CONDITIONS}")
+        order = np.argsort(np.asarray(rows["frame_index"]))
+        flags = (np.asarray(rows[PERTURBATION_COLUMN])[order] if PERTURBATION_COLUMN in rows.column_names
+                 else np.zeros(len(order)))
+        frames = tuple(int(f) for f in np.flatnonzero(flags))
+        infos.append(EpisodeInfo(episode_index=int(e), task=str(fields["task"] or instruction[fields["instruction"]]),
+                                 instruction=instruction[fields["instruction"]],
+                                 condition=CONDITIONS[fields["condition"]], num_frames=len(order),
+                                 perturbation_frames=frames, perturbation_kinds=("unknown",) * len(frames),
+                                 summary={"rebuilt_from_columns": True}))
     return infos

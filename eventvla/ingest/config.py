@@ -12,6 +12,9 @@ from dataclasses import dataclass, field
 
 #: What to do with a grid frame where a stream has no sample young enough (see resample.py).
 ON_MISSING = ("drop", "reject")
+#: What to do with a gap (missing frames between kept ones, see resample.py): split the episode there,
+#: reject the episode, or keep the frames (held samples) flagged 0 in the ``valid`` column.
+ON_GAP = ("split", "reject", "keep")
 STATE_AT = ("camera", "grid")
 
 
@@ -26,10 +29,12 @@ class CameraSpec:
     Attributes:
         topic: The image topic.
         max_age_s: A frame may hold the latest image up to this old (s); older means missing.
+        image_size: ``[height, width]`` this camera is resized to (empty: the topic map's ``image_size``).
     """
 
     topic: str = ""
     max_age_s: float = 0.05
+    image_size: list[int] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -97,7 +102,7 @@ class TopicMap:
         name: The preset's name (recorded in the import summary).
         robot_type: LeRobot's ``robot_type``.
         fps: Rate of the frame grid every stream is resampled to (Hz).
-        image_size: ``[height, width]`` every camera is resized to.
+        image_size: ``[height, width]`` every camera is resized to, unless its own ``image_size`` is set.
         grid_phase: The grid starts this fraction of a period after the latest first stamp, so that
             stamp jitter below half a period never makes a 30 Hz stream skip or repeat a sample.
         stamp_reorder_s: Header stamps of a stream may step back by up to this much (stamp jitter
@@ -144,7 +149,12 @@ class ImportConfig:
         condition: ``static`` or ``dynamic`` for every episode (overrides the log's).
         on_missing: ``drop`` the frames where a stream is older than its max age, or ``reject``
             the episode.
-        min_frames: An episode with fewer frames kept is rejected.
+        on_gap: With ``on_missing=drop``, what a gap (dropped frames between kept ones) does:
+            ``split`` the episode there into LeRobot episodes of their own (so that LeRobot's
+            ``timestamp`` stays the time since the episode's first frame), ``reject`` the episode,
+            or ``keep`` the gap's frames (each stream holds its last sample) with ``valid`` = 0.
+        min_frames: An episode (or a piece of a split one) with fewer frames kept is rejected
+            (pieces: dropped and counted).
         use_videos: Store cameras as videos (AV1); false stores PNG images in the Parquet files.
         workers: Processes decoding and resampling logs in parallel (1: in this process).
         skip_bad: Skip bad logs or episodes (listed in the summary, exit code 4) instead of failing.
@@ -160,6 +170,7 @@ class ImportConfig:
     instruction: str = ""
     condition: str = ""
     on_missing: str = "drop"
+    on_gap: str = "split"
     min_frames: int = 2
     use_videos: bool = True
     workers: int = 2

@@ -19,7 +19,7 @@ from eventvla.ingest import messages as M
 from eventvla.ingest.config import ImportConfig
 from eventvla.ingest.errors import LogError
 from eventvla.ingest.readers import RawMessage, read_log
-from eventvla.ingest.resample import event_frames, hold, latency_stats, make_grid
+from eventvla.ingest.resample import event_frames, hold, latency_stats, make_grid, ok_runs
 
 
 @dataclass
@@ -27,7 +27,7 @@ class Episode:
     """One resampled episode: LeRobot feature key -> per-frame array, plus what the sidecar needs."""
 
     source: str
-    log_episode: int
+    log_episode: int  # index within its log (pieces of a split episode share it; ``summary["piece"]``)
     task: str
     instruction: str
     condition: str
@@ -84,8 +84,8 @@ def decode_log(path: Path, cfg: ImportConfig) -> LogResult:
     for i, (start, end, marker_info) in enumerate(_windows(tm.episode.marker_topic, by_topic)):
         try:
             window = {t: [m for m in msgs if start <= m.log_time_ns < end] for t, msgs in by_topic.items()}
-            ep = _episode(path, i, cfg, streams, window, {**file_info, **marker_info}, result.names)
-            result.episodes.append(ep)
+            result.episodes.extend(_episodes(path, i, cfg, streams, window, {**file_info, **marker_info},
+                                             result.names))
         except LogError as err:
             if not cfg.skip_bad:
                 raise
@@ -134,26 +134,27 @@ def _file_info(path: Path, cfg: ImportConfig, metadata: dict) -> dict[str, str]:
 
 
 def _stamps(path, i, topic, msgs, reorder_s: float) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Header stamps (s), log time where a stamp is zero, in stamp order.
+    """Header stamps (integer ns, exact), log time where a stamp is zero, in stamp order.
 
-    Returns ``(stamps, order, zero_count, reordered_count)``; stamps that step back by at most
+    Returns ``(stamps_ns, order, zero_count, reordered_count)``; stamps that step back by at most
     ``reorder_s`` (jitter of a fast stream) are sorted, a larger step back is an error.
     """
-    header = np.array([M.header_stamp_s(m.msg) for m in msgs])
-    log_s = np.array([m.log_time_ns * 1e-9 for m in msgs])
-    zero = header == 0.0
-    stamps = np.where(zero, log_s, header)
+    header = np.array([M.header_stamp_ns(m.msg) for m in msgs], np.int64)
+    log_ns = np.array([m.log_time_ns for m in msgs], np.int64)
+    zero = header == 0
+    stamps = np.where(zero, log_ns, header)
     running_max = np.maximum.accumulate(stamps)
-    back = np.flatnonzero(running_max - stamps > reorder_s)
+    back = np.flatnonzero(running_max - stamps > round(reorder_s * 1e9))
     if len(back):
         j = int(back[0])
-        raise LogError(str(path), f"topic {topic}: stamps go backwards at message {j} ({stamps[j]:.6f} s after "
-                       f"{running_max[j]:.6f} s; more than topic_map.stamp_reorder_s={reorder_s})", i)
+        raise LogError(str(path), f"topic {topic}: stamps go backwards at message {j} ({stamps[j] * 1e-9:.6f} s "
+                       f"after {running_max[j] * 1e-9:.6f} s; more than topic_map.stamp_reorder_s={reorder_s})", i)
     order = np.argsort(stamps, kind="stable")
     return stamps[order], order, int(zero.sum()), int((stamps < running_max).sum())
 
 
-def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Episode:
+def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> list[Episode]:
+    """One log episode -> its LeRobot episodes (several when ``on_gap=split`` cuts it at gaps)."""
     tm = cfg.topic_map
     info = {**info, **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
                                          ("condition", cfg.condition)) if v}}
@@ -169,12 +170,13 @@ def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Ep
     if info["condition"] not in CONDITIONS:
         raise LogError(str(path), f"condition {info['condition']!r}, expected one of {CONDITIONS}", i)
 
-    stamps, samples, zero_stamps, reordered, sizes = {}, {}, {}, {}, tuple(tm.image_size)
+    stamps, stamps_ns, samples, zero_stamps, reordered = {}, {}, {}, {}, {}
     for name, topic in streams.items():
         msgs = window.get(topic, [])
         if not msgs:
             raise LogError(str(path), f"missing topic {topic}: no messages in this episode", i)
-        stamps[name], order, zero_stamps[name], reordered[name] = _stamps(path, i, topic, msgs, tm.stamp_reorder_s)
+        stamps_ns[name], order, zero_stamps[name], reordered[name] = _stamps(path, i, topic, msgs, tm.stamp_reorder_s)
+        stamps[name] = stamps_ns[name] * 1e-9  # float seconds for the grid; the columns use the exact ns
         msgs = [msgs[j] for j in order]
         if name in tm.cameras:
             first = M.image_signature(msgs[0].msg, msgs[0].msgtype)
@@ -191,7 +193,7 @@ def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Ep
     grid = make_grid(stamps, tm.fps, tm.grid_phase)
     if len(grid) == 0:
         raise LogError(str(path), "streams do not overlap in time (no frame where every stream has started)", i)
-    held, ok_all, missing = {}, np.ones(len(grid), bool), {}
+    held, ok, missing = {}, {}, {}
     # cameras first: with state_at=camera the state is sampled at the reference camera's image stamps
     for name in sorted(streams, key=lambda n: n not in tm.cameras):
         spec = tm.cameras.get(name) or (tm.state if name == "state" else tm.action)
@@ -199,51 +201,93 @@ def _episode(path, i, cfg: ImportConfig, streams, window, info, names_out) -> Ep
         if name == "state" and tm.state_at == "camera" and tm.cameras:
             ref = next(iter(tm.cameras))
             at = np.where(held[ref][1] < np.inf, stamps[ref][held[ref][0]], grid)  # before the first image: grid
-        index, ok, age = hold(stamps[name], at, spec.max_age_s)
+        index, ok[name], age = hold(stamps[name], at, spec.max_age_s)
         held[name] = (index, age)
-        missing[name] = int((~ok).sum())
-        ok_all &= ok
+        missing[name] = int((~ok[name]).sum())
+    ok_all = np.logical_and.reduce(list(ok.values()))
     if cfg.on_missing == "reject" and not ok_all.all():
         worst = {k: v for k, v in missing.items() if v}
         raise LogError(str(path), f"{int((~ok_all).sum())} of {len(grid)} frames miss a stream beyond its max "
                        f"age (per stream: {worst}); on_missing=reject", i)
-    keep = np.flatnonzero(ok_all)
-    if len(keep) < cfg.min_frames:
-        raise LogError(str(path), f"only {len(keep)} frames kept of {len(grid)} (min_frames={cfg.min_frames}); "
-                       f"frames missing per stream: {missing}", i)
+    spans = _spans(path, i, cfg, grid, ok, ok_all)
 
-    frames: dict[str, np.ndarray] = {}
-    for name in streams:
-        index = held[name][0][keep]
-        if name in tm.cameras:
-            frames[f"observation.images.{name}"] = _images(path, i, streams[name], samples[name], index, sizes)
-        else:
-            key = "observation.state" if name == "state" else "action"
-            frames[key] = samples[name][index].astype(np.float32)
-        frames[f"stamp.{name}"] = stamps[name][index].reshape(-1, 1)
-    events, lost_events = {}, {}
+    # Events go to the first kept frame at or after them (rule 4), over the whole log episode; then
+    # each is assigned to the piece holding that frame.
+    kept = np.concatenate([np.arange(a, b) for a, b in spans])
+    starts = np.cumsum([0] + [b - a for a, b in spans])
+    event_at = {}
     for ename, espec in tm.events.items():
         msgs = window.get(espec.topic, [])
         times = np.array([M.header_stamp_s(m.msg) or m.log_time_ns * 1e-9 for m in msgs])
         kinds = [str(M.json_string(m.msg, m.msgtype).get(espec.kind_field, "")) for m in msgs]
-        at = event_frames(times, grid[keep]) if len(msgs) else np.zeros(0, int)
-        column = np.zeros((len(keep), 1), np.int8)
-        column[at[at >= 0], 0] = 1
-        frames[f"event.{ename}"] = column
-        events[ename] = [(int(f), k) for f, k in zip(at, kinds, strict=True) if f >= 0]
-        lost_events[ename] = int((at < 0).sum())
-    summary = {
-        "log_episode": i, "frames_grid": len(grid), "frames_kept": int(len(keep)),
-        "frames_dropped": int(len(grid) - len(keep)), "missing_per_stream": missing,
-        "zero_stamps_fallback": {k: v for k, v in zero_stamps.items() if v},
-        "stamps_reordered": {k: v for k, v in reordered.items() if v},
-        "latency": {name: {**latency_stats(held[name][1][keep]), **_transport(window[streams[name]])}
-                    for name in streams},
-        "events_after_last_frame": {k: v for k, v in lost_events.items() if v},
-        "grid_start_s": round(float(grid[0]), 6), "log_info": {k: v for k, v in info.items()
-                                                               if k not in ("task", "instruction", "condition")},
-    }
-    return Episode(str(path), i, info["task"], info["instruction"], info["condition"], frames, events, summary)
+        event_at[ename] = (event_frames(times, grid[kept]) if len(msgs) else np.zeros(0, int), kinds)
+
+    pieces, prev_end = [], 0
+    for p_index, (a, b) in enumerate(spans):
+        keep = np.arange(a, b)
+        origin_ns = int(round(float(grid[a]) * 1e9))  # the piece's frame 0: stamps are relative to it
+        frames: dict[str, np.ndarray] = {}
+        for name in streams:
+            index = held[name][0][keep]
+            if name in tm.cameras:
+                size = tuple(tm.cameras[name].image_size or tm.image_size)
+                frames[f"observation.images.{name}"] = _images(path, i, streams[name], samples[name], index, size)
+            else:
+                key = "observation.state" if name == "state" else "action"
+                frames[key] = samples[name][index].astype(np.float32)
+            frames[f"stamp.{name}"] = ((stamps_ns[name][index] - origin_ns) * 1e-9).reshape(-1, 1)
+        if cfg.on_gap == "keep":
+            frames["valid"] = ok_all[keep].astype(np.int8).reshape(-1, 1)
+        events, lost_events = {}, {}
+        for ename, (at, kinds) in event_at.items():
+            local = at - starts[p_index]
+            mine = (at >= 0) & (local >= 0) & (local < b - a)
+            column = np.zeros((b - a, 1), np.int8)
+            column[local[mine], 0] = 1
+            frames[f"event.{ename}"] = column
+            events[ename] = [(int(f), k) for f, k, m in zip(local, kinds, mine, strict=True) if m]
+            if p_index == len(spans) - 1:
+                lost_events[ename] = int((at < 0).sum())
+        last = p_index == len(spans) - 1
+        dropped = (a - prev_end) + (len(grid) - b if last else 0)  # before this piece; the last also after it
+        prev_end = b
+        summary = {
+            "log_episode": i, "piece": p_index, "pieces": len(spans), "frames_grid": len(grid),
+            "frames_kept": int(b - a), "frames_dropped": int(dropped),
+            "frames_invalid": int((~ok_all[keep]).sum()), "missing_per_stream": missing,
+            "zero_stamps_fallback": {k: v for k, v in zero_stamps.items() if v},
+            "stamps_reordered": {k: v for k, v in reordered.items() if v},
+            "latency": {name: {**latency_stats(held[name][1][keep]), **_transport(window[streams[name]])}
+                        for name in streams},
+            "events_after_last_frame": {k: v for k, v in lost_events.items() if v},
+            "grid_start_s": round(origin_ns * 1e-9, 9), "stamp_origin_ns": origin_ns,
+            "log_info": {k: v for k, v in info.items() if k not in ("task", "instruction", "condition")},
+        }
+        pieces.append(Episode(str(path), i, info["task"], info["instruction"], info["condition"], frames, events,
+                              summary))
+    return pieces
+
+
+def _spans(path, i, cfg: ImportConfig, grid, ok: dict[str, np.ndarray], ok_all) -> list[tuple[int, int]]:
+    """The grid ranges ``[a, b)`` that become LeRobot episodes, by ``cfg.on_gap`` (missing frames at the
+    start or end of the episode are only trimmed; a gap is a run of missing frames between kept ones)."""
+    runs = ok_runs(ok_all)
+    gaps = [(runs[k][1], runs[k + 1][0]) for k in range(len(runs) - 1)]
+    if gaps and cfg.on_gap == "reject":
+        a, b = gaps[0]
+        why = sorted(name for name, o in ok.items() if not o[a:b].all())
+        raise LogError(str(path), f"{len(gaps)} gap(s) inside the episode; the first: frames {a}..{b - 1} "
+                       f"({(b - a) / cfg.topic_map.fps:.3f} s from {grid[a] - grid[0]:.3f} s after the first grid "
+                       f"frame) where {why} are older than their max age; on_gap=reject", i)
+    spans = [(runs[0][0], runs[-1][1])] if cfg.on_gap == "keep" and runs else runs
+    long_enough = [(a, b) for a, b in spans if b - a >= cfg.min_frames]
+    if not long_enough:
+        kept = max((b - a for a, b in spans), default=0)
+        missing = {name: int((~o).sum()) for name, o in ok.items()}
+        raise LogError(str(path), f"only {kept} frames kept of {len(grid)} (min_frames={cfg.min_frames}"
+                       + (f", longest of {len(spans)} pieces split at gaps" if len(spans) > 1 else "")
+                       + f"); frames missing per stream: {missing}", i)
+    return long_enough
 
 
 def _transport(msgs: list[RawMessage]) -> dict[str, float]:

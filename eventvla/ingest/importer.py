@@ -24,9 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from eventvla.cli.common import UserError
-from eventvla.episodes import EpisodeInfo, write_episode_infos
-from eventvla.ingest.config import ON_MISSING, STATE_AT, ImportConfig
+from eventvla.episodes import CONDITION_COLUMN, CONDITIONS, TASK_COLUMN, EpisodeInfo, write_episode_infos
+from eventvla.ingest.config import ON_GAP, ON_MISSING, STATE_AT, ImportConfig
 from eventvla.ingest.decode import Episode, LogResult, decode_log
 from eventvla.ingest.errors import (
     EXIT_BAD_INPUT,
@@ -69,9 +71,9 @@ class ImportReport:
 def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
     """The LeRobot feature spec of the dataset (data/README.md section 2)."""
     tm = cfg.topic_map
-    h, w = tm.image_size
     out: dict[str, dict] = {}
-    for cam in tm.cameras:
+    for cam, spec in tm.cameras.items():
+        h, w = spec.image_size or tm.image_size
         out[f"observation.images.{cam}"] = {"dtype": "video" if cfg.use_videos else "image",
                                             "shape": (h, w, 3), "names": ["height", "width", "channels"]}
     out["observation.state"] = {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]}
@@ -80,6 +82,12 @@ def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
         out[f"stamp.{stream}"] = {"dtype": "float64", "shape": (1,), "names": None}
     for event in tm.events:
         out[f"event.{event}"] = {"dtype": "int8", "shape": (1,), "names": None}
+    # The episode's own metadata, on every frame, so that lerobot's dataset tools (which keep data
+    # columns but not extra files) keep it: the sidecar is rebuilt from these (eventvla.episodes).
+    out[CONDITION_COLUMN] = {"dtype": "int8", "shape": (1,), "names": None}  # index into CONDITIONS
+    out[TASK_COLUMN] = {"dtype": "string", "shape": (1,), "names": None}
+    if cfg.on_gap == "keep":
+        out["valid"] = {"dtype": "int8", "shape": (1,), "names": None}
     return out
 
 
@@ -95,6 +103,12 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
     """
     if cfg.on_missing not in ON_MISSING:
         raise UserError(f"on_missing={cfg.on_missing!r}, expected one of {ON_MISSING}", EXIT_USAGE)
+    if cfg.on_gap not in ON_GAP:
+        raise UserError(f"on_gap={cfg.on_gap!r}, expected one of {ON_GAP}", EXIT_USAGE)
+    for name, size in [("topic_map.image_size", cfg.topic_map.image_size)] + [
+            (f"topic_map.cameras.{c}.image_size", s.image_size) for c, s in cfg.topic_map.cameras.items() if s.image_size]:
+        if len(size) != 2 or min(size) < 1:
+            raise UserError(f"{name}={list(size)}, expected [height, width] (two positive ints)", EXIT_USAGE)
     if cfg.topic_map.state_at not in STATE_AT:
         raise UserError(f"topic_map.state_at={cfg.topic_map.state_at!r}, expected one of {STATE_AT}", EXIT_USAGE)
     if not cfg.inputs:
@@ -211,8 +225,9 @@ def _account(report: ImportReport, result: LogResult, first_index: int) -> list[
 
 def _add_episode(dataset, ep: Episode) -> None:
     keys = list(ep.frames)
+    episode_columns = {CONDITION_COLUMN: np.array([CONDITIONS.index(ep.condition)], np.int8), TASK_COLUMN: ep.task}
     for t in range(ep.num_frames):
-        dataset.add_frame({**{k: ep.frames[k][t] for k in keys}, "task": ep.instruction})
+        dataset.add_frame({**{k: ep.frames[k][t] for k in keys}, **episode_columns, "task": ep.instruction})
     dataset.save_episode()
 
 

@@ -33,6 +33,14 @@ def header_stamp_s(msg: Any) -> float:
     return float(stamp.sec) + float(stamp.nanosec) * 1e-9
 
 
+def header_stamp_ns(msg: Any) -> int:
+    """The header stamp in integer nanoseconds (exact), 0 when the message has no header or the stamp is zero."""
+    header = getattr(msg, "header", None)
+    if header is None:
+        return 0
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
 def image_signature(msg: Any, msgtype: str) -> tuple:
     """What must not change within one stream: (type, encoding/format[, height, width])."""
     if msgtype == "sensor_msgs/msg/Image":

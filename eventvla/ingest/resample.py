@@ -13,8 +13,10 @@ The rule (documented in data/README.md):
    (``on_missing=drop``) or the episode rejected (``on_missing=reject``). Nothing is zero-filled.
    With ``topic_map.state_at=camera`` (the default) the state is held at the stamps of the first
    camera's images used instead of at ``t_k`` (``hold(state_stamps, image_stamps, ...)``).
-4. The raw stamp of the sample used is kept in ``stamp.<stream>``; an event at time t marks the first
-   kept frame with ``t_k >= t``.
+4. The stamp of the sample used is kept in ``stamp.<stream>``, relative to the episode's frame 0; an
+   event at time t marks the first kept frame with ``t_k >= t``.
+5. Missing frames between kept ones form a gap: ``on_gap=split`` starts a new episode after it
+   (:func:`ok_runs`), ``reject`` refuses the episode, ``keep`` keeps the frames flagged invalid.
 
 Usage:
     grid = make_grid({"front": stamps_a, "state": stamps_b}, fps=30, phase=0.5)
@@ -52,6 +54,13 @@ def hold(stamps: np.ndarray, grid: np.ndarray, max_age_s: float) -> tuple[np.nda
     age = grid - stamps[index] if len(stamps) else np.full(len(grid), np.inf)
     ok = present & (age <= max_age_s + EPS_S)
     return index, ok, np.where(present, age, np.inf)
+
+
+def ok_runs(ok: np.ndarray) -> list[tuple[int, int]]:
+    """The runs ``[start, end)`` of consecutive True values of ``ok``, in order."""
+    padded = np.concatenate([[False], np.asarray(ok, bool), [False]])
+    edges = np.flatnonzero(padded[1:] != padded[:-1])
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def event_frames(event_times: np.ndarray, kept_grid: np.ndarray) -> np.ndarray:

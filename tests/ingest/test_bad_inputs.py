@@ -117,8 +117,9 @@ def test_zero_stamps_fall_back_to_log_time(make_log, run, tmp_path):
     import pyarrow.parquet as pq
 
     table = pq.read_table(next((tmp_path / "dataset" / "data").rglob("*.parquet")))
-    log_times = {m.log_time_ns * 1e-9 for m in msgs if m.topic == "/joint_states"}
-    assert all(any(abs(s - t) < 1e-12 for t in log_times) for s in table["stamp.state"].to_pylist())
+    log_ns = {m.log_time_ns for m in msgs if m.topic == "/joint_states"}
+    # stamps are stored relative to the episode's first frame, exact to the nanosecond
+    assert all(ep["stamp_origin_ns"] + round(s * 1e9) in log_ns for s in table["stamp.state"].to_pylist())
 
 
 def test_backwards_stamps(make_log, run, tmp_path, failed_cleanly):
@@ -225,12 +226,13 @@ def test_a_gap_beyond_max_age_drops_frames_or_rejects_the_episode(make_log, run,
         failed_cleanly(code, out, EXIT_BAD_INPUT, str(path), "miss a stream beyond its max age", "'front'")
         return
     assert code == 0, out
-    ep = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())["episode_summaries"][0]
+    eps = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())["episode_summaries"]
+    assert [(e["log_episode"], e["piece"], e["pieces"]) for e in eps] == [(0, 0, 2), (0, 1, 2)]  # on_gap=split
     # 6 images missing (1.0 .. 1.167 s): the grid points 1.05 .. 1.18 s hold an image older than 50 ms
     # (the one at ~1.017 s is 50 ms +- jitter away from the last image before the gap)
     # (state_at=camera: the first frame's image may predate the first joint state; that frame has no
     # state at its image's time and is dropped as well)
-    missing = ep["missing_per_stream"]
-    assert missing["front"] in (5, 6) and ep["frames_dropped"] == missing["front"] + missing["state"]
+    missing = eps[0]["missing_per_stream"]
+    assert missing["front"] in (5, 6) and sum(e["frames_dropped"] for e in eps) == missing["front"] + missing["state"]
     assert missing["state"] <= 1
-    assert ep["frames_kept"] + ep["frames_dropped"] == ep["frames_grid"]
+    assert sum(e["frames_kept"] + e["frames_dropped"] for e in eps) == eps[0]["frames_grid"]

@@ -46,7 +46,7 @@ class by_stamp:  # noqa: N801
 
     def __getitem__(self, stamp_s):
         j = int(np.argmin(np.abs(self.stamps - stamp_s)))
-        assert abs(self.stamps[j] - stamp_s) < 2e-9, stamp_s
+        assert abs(self.stamps[j] - stamp_s) < 1e-6, stamp_s  # float64 epoch seconds: about 0.2 us apart
         return j, self.msgs[j]
 
 
@@ -75,19 +75,23 @@ def test_multi_episode_mcap_imports_and_values_follow_the_resampling_rule(make_l
         # state, so it has no state at its image's time (state_at=camera)
         first = info.summary["frames_dropped"]
         assert first == info.summary["missing_per_stream"]["state"] <= 1
-        grid = info.summary["grid_start_s"] + (first + np.arange(len(rows))) / 30
+        # stamps are stored relative to frame 0 of the episode (its grid time, stamp_origin_ns)
+        origin = info.summary["stamp_origin_ns"] * 1e-9
+        assert info.summary["grid_start_s"] == pytest.approx(origin, abs=1e-6)
+        grid = origin + np.arange(len(rows)) / 30
+        assert abs(table["timestamp"][rows, 0] - np.arange(len(rows)) / 30).max() < 1e-6
         for k, row in enumerate(rows):
-            s = float(table["stamp.state"][row][0])
+            s = origin + float(table["stamp.state"][row][0])
             _, m = state_msgs[s]
             # the value is the sample's, the sample is the latest at the front image's stamp
             # (topic_map.state_at=camera), and young enough; the image is the latest at the grid time
-            image_t = float(table["stamp.front"][row][0])
+            image_t = origin + float(table["stamp.front"][row][0])
             np.testing.assert_array_equal(table["observation.state"][row], np.float32(m.fields["position"]))
             assert image_t <= grid[k] + 1e-9 and s <= image_t + 1e-9 and image_t - s <= cfg.topic_map.state.max_age_s
             assert not ((all_state_stamps > s + 1e-9) & (all_state_stamps <= image_t + 1e-9)).any()
         # images: the held JPEG, decoded and resized (JPEG keeps the pattern within a few levels)
         for row in rows[::15]:
-            j, _ = cam_msgs[float(table["stamp.front"][row][0])]
+            j, _ = cam_msgs[origin + float(table["stamp.front"][row][0])]
             j_in_ep = j if e == 0 else j - 60
             got = (ds[int(row)]["observation.images.front"].numpy().transpose(1, 2, 0) * 255).round()
             err = [np.abs(got - cv2.resize(frame_image(j_in_ep + d, (32, 32), 0), (64, 64),
@@ -199,5 +203,6 @@ def test_example_real_rig_preset_with_raw_image_and_float_array_command(tmp_path
     expected = cv2.resize(rgb, (64, 64), interpolation=cv2.INTER_AREA)
     np.testing.assert_array_equal(ep.frames["observation.images.front"][0], expected)
     np.testing.assert_array_equal(ep.frames["observation.images.wrist"][0], expected)
-    # the command has no header: its stamp is its log time
-    np.testing.assert_allclose(ep.frames["stamp.action"][:, 0] % (1 / 30), (2e-9 + 10.0) % (1 / 30), atol=1e-6)
+    # the command has no header: its stamp is its log time (2 ns after the frame's k / 30 s)
+    absolute_ns = ep.summary["stamp_origin_ns"] + np.round(ep.frames["stamp.action"][:, 0] * 1e9).astype(np.int64)
+    assert set(absolute_ns.tolist()) <= {int((10.0 + k / 30) * 1e9) + 2 for k in range(45)}

@@ -48,12 +48,13 @@ def test_sim_mcap_and_bag_of_one_episode_give_identical_frames_matching_the_log(
     for key in a.frames:
         np.testing.assert_array_equal(a.frames[key], b.frames[key], err_msg=key)
     # every state row is the /joint_states sample whose stamp the row records
-    from eventvla.ingest.messages import header_stamp_s
+    from eventvla.ingest.messages import header_stamp_ns
 
     log = read_log(stem.with_suffix(".mcap"), {"/joint_states"})
-    by_stamp = {header_stamp_s(m.msg): np.asarray(m.msg.position, np.float32) for m in log.messages}
+    by_stamp = {header_stamp_ns(m.msg): np.asarray(m.msg.position, np.float32) for m in log.messages}
+    origin_ns = a.summary["stamp_origin_ns"]  # stamps are relative to the episode's frame 0, exact to the ns
     for row, stamp in zip(a.frames["observation.state"], a.frames["stamp.state"][:, 0], strict=True):
-        np.testing.assert_array_equal(row, by_stamp[float(stamp)])
+        np.testing.assert_array_equal(row, by_stamp[origin_ns + round(float(stamp) * 1e9)])
 
 
 def test_the_state_is_sampled_at_the_reference_cameras_image_stamp(sim_logs, cfg_for):
