@@ -80,8 +80,9 @@ class InMemoryChunks(torch.utils.data.Dataset):
         idx = int(idx)
         item: dict[str, Any] = {}
         for name, column in self.columns.items():
-            # Through Python scalars/lists, as lerobot's hf_transform_to_torch does (float64 -> float32).
-            item[name] = torch.tensor(column[idx].tolist())
+            # Through Python scalars/lists, as lerobot's hf_transform_to_torch does (float64 -> float32);
+            # strings (the importer's episode.task) stay strings there too.
+            item[name] = str(column[idx]) if column.dtype.kind == "U" else torch.tensor(column[idx].tolist())
         for cam, frames in self.images.items():
             item[cam] = torch.from_numpy(frames[idx]).permute(2, 0, 1).float().div_(255.0)
         window = idx + np.arange(self.chunk_size)

@@ -47,6 +47,22 @@ def test_condition_and_task_columns_match_the_sidecar(imported):
     assert [len(e.perturbation_frames) for e in sidecar] == [1, 0, 2]
 
 
+def test_the_trainers_in_memory_items_carry_the_columns_as_lerobot_does(imported):
+    import torch
+
+    from eventvla.policy.data import open_dataset
+    from eventvla.policy.memory import InMemoryChunks
+
+    lerobot_ds = open_dataset(imported, None, chunk_size=4, in_memory=False)
+    memory_ds = open_dataset(imported, None, chunk_size=4)
+    assert isinstance(memory_ds, InMemoryChunks)
+    for i in (0, len(lerobot_ds) - 1):
+        want, got = lerobot_ds[i], memory_ds[i]
+        assert got[TASK_COLUMN] == want[TASK_COLUMN] and isinstance(got[TASK_COLUMN], str)
+        assert torch.equal(got[CONDITION_COLUMN], want[CONDITION_COLUMN])
+        assert torch.equal(got["stamp.front"], want["stamp.front"])
+
+
 def test_lerobot_edit_dataset_delete_episodes_keeps_the_condition_and_build_events_runs(imported, tmp_path):
     edited = tmp_path / "edited"
     tool = Path(sys.executable).with_name("lerobot-edit-dataset")
