@@ -54,13 +54,19 @@ def _quote(value: str) -> str:
 def _run(cfg) -> None:
     import json
 
+    from eventvla.ingest.errors import EXIT_REASONS
     from eventvla.ingest.importer import import_logs
 
     report = import_logs(cfg)
+    if report.zero_stamps:
+        typer.secho(f"warning: {sum(report.zero_stamps.values())} message(s) had a zero header stamp and took their "
+                    f"log time instead (per stream: {report.zero_stamps}); see zero_stamps_fallback in "
+                    "import_summary.json", fg="yellow", err=True)
     verb = "would import" if report.dry_run else "imported"
     typer.echo(f"{verb} {report.episodes} episode(s), {report.frames} frames "
                f"({report.frames_dropped} dropped) from {report.logs} log(s)"
                + ("" if report.dry_run else f" into {report.output_dir}"))
+    # the result lines come last: what was lost, what was skipped, and what the exit code means
     for loss in report.losses:
         typer.secho(f"recovered with loss: {loss['source']}: {json.dumps({k: v for k, v in loss.items() if k != 'source'})}",
                     fg="yellow", err=True)
@@ -68,4 +74,5 @@ def _run(cfg) -> None:
         where = s["source"] + (f" (episode {s['episode']} of the log)" if s.get("episode") is not None else "")
         typer.secho(f"skipped: {where}: {s['reason']}", fg="yellow", err=True)
     if report.exit_code:
+        typer.secho(f"exit code {report.exit_code}: " + EXIT_REASONS[report.exit_code], fg="yellow", err=True)
         raise typer.Exit(report.exit_code)

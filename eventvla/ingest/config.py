@@ -144,7 +144,8 @@ class ImportConfig:
         output_dir: The LeRobot dataset root to create.
         repo_id: LeRobot ``repo_id`` recorded in the dataset.
         topic_map: The topic map (choose a preset with ``topic_map=<name>``).
-        task: Task name for every episode (overrides the log's).
+        task: Task name for every episode (overrides the log's). Where no source gives one, the
+            episode's instruction as an identifier (``pick_up_the_cup``).
         instruction: Instruction for every episode (overrides the log's).
         condition: ``static`` or ``dynamic`` for every episode (overrides the log's).
         on_missing: ``drop`` the frames where a stream is older than its max age, or ``reject``

@@ -133,6 +133,12 @@ def _file_info(path: Path, cfg: ImportConfig, metadata: dict) -> dict[str, str]:
     return info
 
 
+def task_from_instruction(instruction: str) -> str:
+    """The task name an episode gets when no source names one: its instruction as a lower-case
+    identifier ("Pick up the cup." -> ``pick_up_the_cup``), so episodes with one instruction share a task."""
+    return re.sub(r"[^a-z0-9]+", "_", instruction.lower()).strip("_")[:64] or "task"
+
+
 def _stamps(path, i, topic, msgs, reorder_s: float) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Header stamps (integer ns, exact), log time where a stamp is zero, in stamp order.
 
@@ -163,7 +169,9 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
             info = {**info, **{k: str(v) for k, v in M.json_string(m.msg, m.msgtype).items()},
                     **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
                                          ("condition", cfg.condition)) if v}}
-    for key in ("task", "instruction", "condition"):
+    if not info.get("task") and info.get("instruction"):
+        info["task"] = task_from_instruction(info["instruction"])
+    for key in ("instruction", "condition"):
         if not info.get(key):
             raise LogError(str(path), f"no {key} for the episode: give it in the log ({tm.episode.info_topic or 'info topic'}"
                            f", metadata {tm.episode.metadata_name or '-'}), the file name pattern or {key}=...", i)

@@ -18,6 +18,12 @@ EXIT_BAD_INPUT = 1
 EXIT_USAGE = 2
 EXIT_RECOVERED_WITH_LOSS = 3
 EXIT_SKIPPED = 4
+#: The line ``eventvla import-logs`` ends with when the import succeeded with a non-zero code.
+EXIT_REASONS = {
+    EXIT_RECOVERED_WITH_LOSS: "imported, but data was lost recovering damaged log(s) (listed above; "
+                              "import_summary.json 'losses')",
+    EXIT_SKIPPED: "imported, but bad logs or episodes were skipped (listed above; import_summary.json 'skipped')",
+}
 
 
 class LogError(ValueError):

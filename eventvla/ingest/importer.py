@@ -53,6 +53,7 @@ class ImportReport:
     episodes: int = 0
     frames: int = 0
     frames_dropped: int = 0
+    zero_stamps: dict[str, int] = field(default_factory=dict)  # stream -> messages that took their log time
     skipped: list[dict] = field(default_factory=list)
     losses: list[dict] = field(default_factory=list)
     episode_summaries: list[dict] = field(default_factory=list)
@@ -154,8 +155,9 @@ def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport)
                         + "; ".join(f"{s['source']}: {s['reason']}" for s in report.skipped), EXIT_BAD_INPUT)
     dataset.finalize()
     images = tmp / "images"
-    if cfg.use_videos and images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
-        shutil.rmtree(images)  # LeRobot's empty staging folders for the frames it encoded to video
+    if images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
+        # LeRobot's emptied staging folders of the frames it encoded to video or embedded in Parquet
+        shutil.rmtree(images)
     write_episode_infos(tmp, infos)
     save_resolved(cfg, tmp, CONFIG_FILE)
     summary = {**report.to_dict(), "config": to_dict(cfg), "versions": versions(), "git": git_commit()}
@@ -218,6 +220,9 @@ def _account(report: ImportReport, result: LogResult, first_index: int) -> list[
         report.episodes += 1
         report.frames += ep.num_frames
         report.frames_dropped += ep.summary["frames_dropped"]
+        if ep.summary["piece"] == 0:  # counted over the log episode, repeated in each piece
+            for stream, n in ep.summary["zero_stamps_fallback"].items():
+                report.zero_stamps[stream] = report.zero_stamps.get(stream, 0) + n
         report.episode_summaries.append({"episode_index": first_index + k, "source": ep.source,
                                          "condition": ep.condition, "task": ep.task, **ep.summary})
     return result.episodes

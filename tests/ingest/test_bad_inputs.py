@@ -49,6 +49,9 @@ def test_truncated_mcap_recovers_complete_chunks_with_exit_3(make_log, run, tmp_
     code, out = run(path)
     assert code == EXIT_RECOVERED_WITH_LOSS, out
     assert "recovered with loss" in out and str(path) in out and "truncated" in out
+    lines = out.strip().splitlines()  # the result lines last: the count, the loss, what exit code 3 means
+    assert lines[-3].startswith("imported 1 episode(s)") and lines[-2].startswith(f"recovered with loss: {path}")
+    assert lines[-1].startswith("exit code 3: imported, but data was lost")
     summary = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())
     loss = summary["losses"][0]
     assert loss["kind"] == "truncated" and loss["bytes_in_file"] == int(len(full) * 0.6)
@@ -114,6 +117,8 @@ def test_zero_stamps_fall_back_to_log_time(make_log, run, tmp_path):
     summary = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())
     ep = summary["episode_summaries"][0]
     assert ep["zero_stamps_fallback"] == {"state": 150}
+    assert "warning: 150 message(s) had a zero header stamp and took their log time instead" in out, out
+    assert "{'state': 150}" in out
     import pyarrow.parquet as pq
 
     table = pq.read_table(next((tmp_path / "dataset" / "data").rglob("*.parquet")))
@@ -190,6 +195,8 @@ def test_skip_bad_continues_past_a_bad_log_and_lists_it(make_log, run, tmp_path)
     code, out = run(good, bad, "--skip-bad")
     assert code == EXIT_SKIPPED, out
     assert f"skipped: {bad}" in out and "missing topic /joint_states" in out
+    assert out.strip().splitlines()[-2].startswith(f"skipped: {bad}")
+    assert out.strip().splitlines()[-1].startswith("exit code 4: imported, but bad logs or episodes were skipped")
     summary = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())
     assert summary["episodes"] == 1 and summary["skipped"][0]["source"] == str(bad)
     assert summary["episode_summaries"][0]["source"] == str(good)
