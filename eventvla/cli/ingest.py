@@ -2,6 +2,7 @@
 
 Usage:
     eventvla import-logs runs/x/logs --output runs/x/dataset topic_map=sim workers=2
+    eventvla inspect-log rig.mcap --draft-topic-map rig.yaml
 """
 
 from __future__ import annotations
@@ -44,6 +45,33 @@ def register(app: typer.Typer) -> None:
         extra += ["dry_run=true"] * dry_run + ["skip_bad=true"] * skip_bad
         extra += [f"workers={workers}"] if workers is not None else []
         execute("import_logs", ImportConfig, _run, overrides, print_config, extra=extra)
+
+    @app.command("inspect-log")
+    def inspect_log(
+        path: Annotated[str, typer.Argument(help="A .mcap or .bag file, or a rosbag2 folder.", show_default=False)],
+        draft_topic_map: Annotated[str | None, typer.Option(
+            "--draft-topic-map", help="Write a draft topic map (YAML) for logs like this one.")] = None,
+    ) -> None:
+        """List a log's topics, message types, counts, rates, stamp jitter, gaps, joint names and image
+        encodings and sizes; optionally draft a topic map from them (guesses marked CHECK)."""
+        from pathlib import Path
+
+        from eventvla.ingest.errors import EXIT_BAD_INPUT, LogError
+        from eventvla.ingest.inspect import draft_topic_map as draft
+        from eventvla.ingest.inspect import format_inspection
+        from eventvla.ingest.inspect import inspect_log as inspect
+        from eventvla.io import atomic_write_text
+
+        try:
+            info = inspect(Path(path))
+        except LogError as err:
+            typer.secho(f"error: {err}", fg="red", err=True)
+            raise typer.Exit(EXIT_BAD_INPUT) from err
+        typer.echo(format_inspection(info))
+        if draft_topic_map:
+            out = atomic_write_text(Path(draft_topic_map), draft(info, name=Path(draft_topic_map).stem))
+            typer.echo(f"wrote a draft topic map to {out}: check the lines marked CHECK, then import with "
+                       f"topic_map={out}")
 
 
 def _quote(value: str) -> str:

@@ -74,8 +74,8 @@ def find_logs(paths: list[str | Path]) -> list[Path]:
     return sorted(set(found))
 
 
-def read_log(path: Path, topics: set[str]) -> Log:
-    """Reads the messages of ``topics`` from one log (any supported format).
+def read_log(path: Path, topics: set[str] | None) -> Log:
+    """Reads the messages of ``topics`` (None: every topic) from one log (any supported format).
 
     Raises:
         LogError: the log cannot be read at all, or a message cannot be decoded.
@@ -86,7 +86,7 @@ def read_log(path: Path, topics: set[str]) -> Log:
     return _read_rosbags(path, topics)
 
 
-def _read_mcap(path: Path, topics: set[str]) -> Log:
+def _read_mcap(path: Path, topics: set[str] | None) -> Log:
     from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
     from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
     from mcap_ros2.decoder import DecoderFactory
@@ -114,7 +114,7 @@ def _read_mcap(path: Path, topics: set[str]) -> Log:
             channel = channels.get(record.channel_id)
             if channel is None:
                 raise LogError(str(path), f"message on unknown channel id {record.channel_id}")
-            if channel.topic not in topics:
+            if topics is not None and channel.topic not in topics:
                 return
             schema = schemas.get(channel.schema_id)
             decoder = decoders.get(channel.id)
@@ -185,7 +185,7 @@ def _types(out: list[RawMessage], channels: dict, schemas: dict) -> dict[str, st
     return types
 
 
-def _read_rosbags(path: Path, topics: set[str]) -> Log:
+def _read_rosbags(path: Path, topics: set[str] | None) -> Log:
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.typesys import Stores, get_typestore
 
@@ -195,7 +195,7 @@ def _read_rosbags(path: Path, topics: set[str]) -> Log:
     try:
         with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
             types = {c.topic: c.msgtype for c in reader.connections}
-            conns = [c for c in reader.connections if c.topic in topics]
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
             for conn, log_time, raw in reader.messages(connections=conns):
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)

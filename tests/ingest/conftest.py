@@ -14,6 +14,17 @@ def episode_meta(seed: int, task: str = "pick_place", condition: str = "dynamic"
                         "seed": str(seed), "episode": str(seed)}}
 
 
+@pytest.fixture(scope="session")
+def sim_logs(tmp_path_factory):
+    """One static and one dynamic pick_place episode recorded by the real sim world, as MCAP and bag."""
+    from eventvla.sim.record import EpisodeCounts, RecordConfig, record
+
+    out = tmp_path_factory.mktemp("sim") / "logs"
+    record(RecordConfig(output_dir=str(out), task="pick_place", condition="all", episodes=EpisodeCounts(1, 1),
+                        format="both", image_size=64, workers=1, time_limit_s=3.0))
+    return out
+
+
 @pytest.fixture
 def make_log(tmp_path):
     """make_log(name, msgs=None, fmt=None, **sim_kwargs) -> path of a log under tmp_path/logs."""

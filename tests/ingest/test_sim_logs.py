@@ -11,16 +11,6 @@ from eventvla.ingest.decode import decode_log
 from eventvla.ingest.readers import read_log
 
 
-@pytest.fixture(scope="module")
-def sim_logs(tmp_path_factory):
-    from eventvla.sim.record import EpisodeCounts, RecordConfig, record
-
-    out = tmp_path_factory.mktemp("sim") / "logs"
-    record(RecordConfig(output_dir=str(out), task="pick_place", condition="all", episodes=EpisodeCounts(1, 1),
-                        format="both", image_size=64, workers=1, time_limit_s=3.0))
-    return out
-
-
 def test_sim_recorded_logs_import_with_the_sim_preset(sim_logs, cfg_for, tmp_path):
     mcaps = sorted(sim_logs.rglob("*.mcap"))
     assert len(mcaps) == 2
