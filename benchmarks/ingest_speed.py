@@ -53,14 +53,12 @@ def bare_decode(paths: list[Path], topics: set[str]) -> int:
 def lerobot_write(root: Path, cfg, episodes, names) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from eventvla.ingest.importer import features
+    from eventvla.ingest.importer import add_episode, features
 
     ds = LeRobotDataset.create(cfg.repo_id, cfg.topic_map.fps, features(cfg, names), root=root,
                                robot_type=cfg.topic_map.robot_type, use_videos=cfg.use_videos)
     for ep in episodes:
-        for t in range(ep.num_frames):
-            ds.add_frame({**{k: v[t] for k, v in ep.frames.items()}, "task": ep.instruction})
-        ds.save_episode()
+        add_episode(ds, ep)
     ds.finalize()
 
 

@@ -148,7 +148,7 @@ def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport)
                 dataset = create_lerobot_dataset(cfg.repo_id, cfg.topic_map.fps, features(cfg, result.names),
                                                  root=tmp, robot_type=cfg.topic_map.robot_type,
                                                  use_videos=cfg.use_videos)
-            _add_episode(dataset, ep)
+            add_episode(dataset, ep)
             infos.append(_info(len(infos), ep))
     if dataset is None:
         raise UserError(f"no episode imported from {len(logs)} log(s); skipped: "
@@ -228,7 +228,9 @@ def _account(report: ImportReport, result: LogResult, first_index: int) -> list[
     return result.episodes
 
 
-def _add_episode(dataset, ep: Episode) -> None:
+def add_episode(dataset, ep: Episode) -> None:
+    """Writes one decoded episode into a LeRobot dataset created with :func:`features`: its frames plus
+    the per-frame episode columns (condition, task), with the instruction as LeRobot's ``task``."""
     keys = list(ep.frames)
     episode_columns = {CONDITION_COLUMN: np.array([CONDITIONS.index(ep.condition)], np.int8), TASK_COLUMN: ep.task}
     for t in range(ep.num_frames):
