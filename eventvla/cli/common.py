@@ -12,8 +12,9 @@ place that turns them into a message on stderr (no traceback) and the error's ex
 
 from __future__ import annotations
 
+import contextlib
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Annotated, Any
 
 import typer
@@ -77,13 +78,21 @@ def execute[T](command: str, schema: type[T], run: Callable[[T], Any], overrides
         extra: Overrides derived from real options (``--output`` -> ``output_dir=...``); the
             trailing overrides win over them.
     """
-    try:
+    with reported_errors():
         cfg = load_config(command, schema, [*extra, *(overrides or [])])
         if print_config:
             typer.echo(to_yaml(cfg), nl=False)
             return None
         return run(cfg)
-    except EventvlaError as err:  # the one place an error becomes a message and an exit code
+
+
+@contextlib.contextmanager
+def reported_errors() -> Iterator[None]:
+    """The one place an :class:`EventvlaError` becomes ``error: <message>`` on stderr (no traceback)
+    and the error's exit code; every command runs inside it (through :func:`execute`)."""
+    try:
+        yield
+    except EventvlaError as err:
         sys.stdout.flush()
         typer.secho(f"error: {err}", fg="red", err=True)
         sys.stderr.flush()

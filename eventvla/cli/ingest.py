@@ -2,6 +2,7 @@
 
 Usage:
     eventvla import-logs runs/x/logs --output runs/x/dataset topic_map=sim workers=2
+    eventvla inspect-log rig.mcap --draft-topic-map rig.yaml
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import PrintConfig, as_overrides, execute, register_schema
+from eventvla.cli.common import PrintConfig, as_overrides, execute, register_schema, reported_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -43,17 +44,46 @@ def register(app: typer.Typer) -> None:
                              skip_bad=True if skip_bad else None, workers=workers)
         execute("import_logs", ImportConfig, _run, overrides, print_config, extra=extra)
 
+    @app.command("inspect-log")
+    def inspect_log(
+        path: Annotated[str, typer.Argument(help="A .mcap or .bag file, or a rosbag2 folder.", show_default=False)],
+        draft_topic_map: Annotated[str | None, typer.Option(
+            "--draft-topic-map", help="Write a draft topic map (YAML) for logs like this one.")] = None,
+    ) -> None:
+        """List a log's topics, message types, counts, rates, stamp jitter, gaps, joint names and image
+        encodings and sizes; optionally draft a topic map from them (guesses marked CHECK)."""
+        from pathlib import Path
+
+        from eventvla.ingest.inspect import draft_topic_map as draft
+        from eventvla.ingest.inspect import format_inspection
+        from eventvla.ingest.inspect import inspect_log as inspect
+        from eventvla.io import atomic_write_text
+
+        with reported_errors():
+            info = inspect(Path(path))
+        typer.echo(format_inspection(info))
+        if draft_topic_map:
+            out = atomic_write_text(Path(draft_topic_map), draft(info, name=Path(draft_topic_map).stem))
+            typer.echo(f"wrote a draft topic map to {out}: check the lines marked CHECK, then import with "
+                       f"topic_map={out}")
+
 
 def _run(cfg) -> None:
     import json
 
+    from eventvla.ingest.errors import EXIT_REASONS
     from eventvla.ingest.importer import import_logs
 
     report = import_logs(cfg)
+    if report.zero_stamps:
+        typer.secho(f"warning: {sum(report.zero_stamps.values())} message(s) had a zero header stamp and took their "
+                    f"log time instead (per stream: {report.zero_stamps}); see zero_stamps_fallback in "
+                    "import_summary.json", fg="yellow", err=True)
     verb = "would import" if report.dry_run else "imported"
     typer.echo(f"{verb} {report.episodes} episode(s), {report.frames} frames "
                f"({report.frames_dropped} dropped) from {report.logs} log(s)"
                + ("" if report.dry_run else f" into {report.output_dir}"))
+    # the result lines come last: what was lost, what was skipped, and what the exit code means
     for loss in report.losses:
         typer.secho(f"recovered with loss: {loss['source']}: {json.dumps({k: v for k, v in loss.items() if k != 'source'})}",
                     fg="yellow", err=True)
@@ -61,4 +91,5 @@ def _run(cfg) -> None:
         where = s["source"] + (f" (episode {s['episode']} of the log)" if s.get("episode") is not None else "")
         typer.secho(f"skipped: {where}: {s['reason']}", fg="yellow", err=True)
     if report.exit_code:
+        typer.secho(f"exit code {report.exit_code}: " + EXIT_REASONS[report.exit_code], fg="yellow", err=True)
         raise typer.Exit(report.exit_code)

@@ -24,9 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eventvla.episodes import EpisodeInfo, write_episode_infos
+import numpy as np
+
+from eventvla.episodes import CONDITION_COLUMN, CONDITIONS, TASK_COLUMN, EpisodeInfo, write_episode_infos
 from eventvla.errors import InputError, OutputExistsError, UsageError
-from eventvla.ingest.config import ON_MISSING, STATE_AT, ImportConfig
+from eventvla.ingest.config import ON_GAP, ON_MISSING, STATE_AT, ImportConfig
 from eventvla.ingest.decode import Episode, LogResult, decode_log
 from eventvla.ingest.errors import (
     EXIT_OK,
@@ -49,6 +51,7 @@ class ImportReport:
     episodes: int = 0
     frames: int = 0
     frames_dropped: int = 0
+    zero_stamps: dict[str, int] = field(default_factory=dict)  # stream -> messages that took their log time
     skipped: list[dict] = field(default_factory=list)
     losses: list[dict] = field(default_factory=list)
     episode_summaries: list[dict] = field(default_factory=list)
@@ -67,9 +70,9 @@ class ImportReport:
 def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
     """The LeRobot feature spec of the dataset (data/README.md section 2)."""
     tm = cfg.topic_map
-    h, w = tm.image_size
     out: dict[str, dict] = {}
-    for cam in tm.cameras:
+    for cam, spec in tm.cameras.items():
+        h, w = spec.image_size or tm.image_size
         out[f"observation.images.{cam}"] = {"dtype": "video" if cfg.use_videos else "image",
                                             "shape": (h, w, 3), "names": ["height", "width", "channels"]}
     out["observation.state"] = {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]}
@@ -78,6 +81,12 @@ def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
         out[f"stamp.{stream}"] = {"dtype": "float64", "shape": (1,), "names": None}
     for event in tm.events:
         out[f"event.{event}"] = {"dtype": "int8", "shape": (1,), "names": None}
+    # The episode's own metadata, on every frame, so that lerobot's dataset tools (which keep data
+    # columns but not extra files) keep it: the sidecar is rebuilt from these (eventvla.episodes).
+    out[CONDITION_COLUMN] = {"dtype": "int8", "shape": (1,), "names": None}  # index into CONDITIONS
+    out[TASK_COLUMN] = {"dtype": "string", "shape": (1,), "names": None}
+    if cfg.on_gap == "keep":
+        out["valid"] = {"dtype": "int8", "shape": (1,), "names": None}
     return out
 
 
@@ -94,6 +103,12 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
     """
     if cfg.on_missing not in ON_MISSING:
         raise UsageError(f"on_missing={cfg.on_missing!r}, expected one of {ON_MISSING}")
+    if cfg.on_gap not in ON_GAP:
+        raise UsageError(f"on_gap={cfg.on_gap!r}, expected one of {ON_GAP}")
+    for name, size in [("topic_map.image_size", cfg.topic_map.image_size)] + [
+            (f"topic_map.cameras.{c}.image_size", s.image_size) for c, s in cfg.topic_map.cameras.items() if s.image_size]:
+        if len(size) != 2 or min(size) < 1:
+            raise UsageError(f"{name}={list(size)}, expected [height, width] (two positive ints)")
     if cfg.topic_map.state_at not in STATE_AT:
         raise UsageError(f"topic_map.state_at={cfg.topic_map.state_at!r}, expected one of {STATE_AT}")
     if not cfg.inputs:
@@ -129,15 +144,16 @@ def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport)
                 dataset = create_lerobot_dataset(cfg.repo_id, cfg.topic_map.fps, features(cfg, result.names),
                                                  root=tmp, robot_type=cfg.topic_map.robot_type,
                                                  use_videos=cfg.use_videos)
-            _add_episode(dataset, ep)
+            add_episode(dataset, ep)
             infos.append(_info(len(infos), ep))
     if dataset is None:
         raise InputError(f"no episode imported from {len(logs)} log(s); skipped: "
                         + "; ".join(f"{s['source']}: {s['reason']}" for s in report.skipped))
     dataset.finalize()
     images = tmp / "images"
-    if cfg.use_videos and images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
-        shutil.rmtree(images)  # LeRobot's empty staging folders for the frames it encoded to video
+    if images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
+        # LeRobot's emptied staging folders of the frames it encoded to video or embedded in Parquet
+        shutil.rmtree(images)
     write_episode_infos(tmp, infos)
     save_resolved(cfg, tmp, CONFIG_FILE)
     summary = {**report.to_dict(), "config": to_dict(cfg), "versions": versions(), "git": git_commit()}
@@ -198,15 +214,21 @@ def _account(report: ImportReport, result: LogResult, first_index: int) -> list[
         report.episodes += 1
         report.frames += ep.num_frames
         report.frames_dropped += ep.summary["frames_dropped"]
+        if ep.summary["piece"] == 0:  # counted over the log episode, repeated in each piece
+            for stream, n in ep.summary["zero_stamps_fallback"].items():
+                report.zero_stamps[stream] = report.zero_stamps.get(stream, 0) + n
         report.episode_summaries.append({"episode_index": first_index + k, "source": ep.source,
                                          "condition": ep.condition, "task": ep.task, **ep.summary})
     return result.episodes
 
 
-def _add_episode(dataset, ep: Episode) -> None:
+def add_episode(dataset, ep: Episode) -> None:
+    """Writes one decoded episode into a LeRobot dataset created with :func:`features`: its frames plus
+    the per-frame episode columns (condition, task), with the instruction as LeRobot's ``task``."""
     keys = list(ep.frames)
+    episode_columns = {CONDITION_COLUMN: np.array([CONDITIONS.index(ep.condition)], np.int8), TASK_COLUMN: ep.task}
     for t in range(ep.num_frames):
-        dataset.add_frame({**{k: ep.frames[k][t] for k in keys}, "task": ep.instruction})
+        dataset.add_frame({**{k: ep.frames[k][t] for k in keys}, **episode_columns, "task": ep.instruction})
     dataset.save_episode()
 
 

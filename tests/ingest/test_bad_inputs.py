@@ -49,6 +49,9 @@ def test_truncated_mcap_recovers_complete_chunks_with_exit_3(make_log, run, tmp_
     code, out = run(path)
     assert code == EXIT_RECOVERED_WITH_LOSS, out
     assert "recovered with loss" in out and str(path) in out and "truncated" in out
+    lines = out.strip().splitlines()  # the result lines last: the count, the loss, what exit code 3 means
+    assert lines[-3].startswith("imported 1 episode(s)") and lines[-2].startswith(f"recovered with loss: {path}")
+    assert lines[-1].startswith("exit code 3: imported, but data was lost")
     summary = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())
     loss = summary["losses"][0]
     assert loss["kind"] == "truncated" and loss["bytes_in_file"] == int(len(full) * 0.6)
@@ -114,11 +117,14 @@ def test_zero_stamps_fall_back_to_log_time(make_log, run, tmp_path):
     summary = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())
     ep = summary["episode_summaries"][0]
     assert ep["zero_stamps_fallback"] == {"state": 150}
+    assert "warning: 150 message(s) had a zero header stamp and took their log time instead" in out, out
+    assert "{'state': 150}" in out
     import pyarrow.parquet as pq
 
     table = pq.read_table(next((tmp_path / "dataset" / "data").rglob("*.parquet")))
-    log_times = {m.log_time_ns * 1e-9 for m in msgs if m.topic == "/joint_states"}
-    assert all(any(abs(s - t) < 1e-12 for t in log_times) for s in table["stamp.state"].to_pylist())
+    log_ns = {m.log_time_ns for m in msgs if m.topic == "/joint_states"}
+    # stamps are stored relative to the episode's first frame, exact to the nanosecond
+    assert all(ep["stamp_origin_ns"] + round(s * 1e9) in log_ns for s in table["stamp.state"].to_pylist())
 
 
 def test_backwards_stamps(make_log, run, tmp_path, failed_cleanly):
@@ -189,6 +195,8 @@ def test_skip_bad_continues_past_a_bad_log_and_lists_it(make_log, run, tmp_path)
     code, out = run(good, bad, "--skip-bad")
     assert code == EXIT_SKIPPED, out
     assert f"skipped: {bad}" in out and "missing topic /joint_states" in out
+    assert out.strip().splitlines()[-2].startswith(f"skipped: {bad}")
+    assert out.strip().splitlines()[-1].startswith("exit code 4: imported, but bad logs or episodes were skipped")
     summary = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())
     assert summary["episodes"] == 1 and summary["skipped"][0]["source"] == str(bad)
     assert summary["episode_summaries"][0]["source"] == str(good)
@@ -225,12 +233,13 @@ def test_a_gap_beyond_max_age_drops_frames_or_rejects_the_episode(make_log, run,
         failed_cleanly(code, out, EXIT_BAD_INPUT, str(path), "miss a stream beyond its max age", "'front'")
         return
     assert code == 0, out
-    ep = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())["episode_summaries"][0]
+    eps = json.loads((tmp_path / "dataset" / "import_summary.json").read_text())["episode_summaries"]
+    assert [(e["log_episode"], e["piece"], e["pieces"]) for e in eps] == [(0, 0, 2), (0, 1, 2)]  # on_gap=split
     # 6 images missing (1.0 .. 1.167 s): the grid points 1.05 .. 1.18 s hold an image older than 50 ms
     # (the one at ~1.017 s is 50 ms +- jitter away from the last image before the gap)
     # (state_at=camera: the first frame's image may predate the first joint state; that frame has no
     # state at its image's time and is dropped as well)
-    missing = ep["missing_per_stream"]
-    assert missing["front"] in (5, 6) and ep["frames_dropped"] == missing["front"] + missing["state"]
+    missing = eps[0]["missing_per_stream"]
+    assert missing["front"] in (5, 6) and sum(e["frames_dropped"] for e in eps) == missing["front"] + missing["state"]
     assert missing["state"] <= 1
-    assert ep["frames_kept"] + ep["frames_dropped"] == ep["frames_grid"]
+    assert sum(e["frames_kept"] + e["frames_dropped"] for e in eps) == eps[0]["frames_grid"]

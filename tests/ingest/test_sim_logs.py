@@ -11,16 +11,6 @@ from eventvla.ingest.decode import decode_log
 from eventvla.ingest.readers import read_log
 
 
-@pytest.fixture(scope="module")
-def sim_logs(tmp_path_factory):
-    from eventvla.sim.record import EpisodeCounts, RecordConfig, record
-
-    out = tmp_path_factory.mktemp("sim") / "logs"
-    record(RecordConfig(output_dir=str(out), task="pick_place", condition="all", episodes=EpisodeCounts(1, 1),
-                        format="both", image_size=64, workers=1, time_limit_s=3.0))
-    return out
-
-
 def test_sim_recorded_logs_import_with_the_sim_preset(sim_logs, cfg_for, tmp_path):
     mcaps = sorted(sim_logs.rglob("*.mcap"))
     assert len(mcaps) == 2
@@ -48,12 +38,13 @@ def test_sim_mcap_and_bag_of_one_episode_give_identical_frames_matching_the_log(
     for key in a.frames:
         np.testing.assert_array_equal(a.frames[key], b.frames[key], err_msg=key)
     # every state row is the /joint_states sample whose stamp the row records
-    from eventvla.ingest.messages import header_stamp_s
+    from eventvla.ingest.messages import header_stamp_ns
 
     log = read_log(stem.with_suffix(".mcap"), {"/joint_states"})
-    by_stamp = {header_stamp_s(m.msg): np.asarray(m.msg.position, np.float32) for m in log.messages}
+    by_stamp = {header_stamp_ns(m.msg): np.asarray(m.msg.position, np.float32) for m in log.messages}
+    origin_ns = a.summary["stamp_origin_ns"]  # stamps are relative to the episode's frame 0, exact to the ns
     for row, stamp in zip(a.frames["observation.state"], a.frames["stamp.state"][:, 0], strict=True):
-        np.testing.assert_array_equal(row, by_stamp[float(stamp)])
+        np.testing.assert_array_equal(row, by_stamp[origin_ns + round(float(stamp) * 1e9)])
 
 
 def test_the_state_is_sampled_at_the_reference_cameras_image_stamp(sim_logs, cfg_for):
@@ -78,18 +69,21 @@ def test_an_unknown_state_at_is_a_usage_error(sim_logs, cfg_for):
 
 
 def test_a_normal_import_prints_one_result_line_and_no_traceback(sim_logs, tmp_path):
-    """The CLI in a subprocess, as a user runs it: no torchcodec loading traceback (the video backend is
-    pinned without importing it where FFmpeg is missing), no per-episode "Map" bars, the result line."""
+    """The CLI in a subprocess, as a user runs it, with the default video encoding: no torchcodec
+    loading traceback (the video backend is pinned without importing it where FFmpeg is missing), no
+    per-episode "Map" bars, no AV1 encoder banner or FFmpeg info notes; the result line last."""
     import os
     import subprocess
     import sys
     from pathlib import Path
 
     exe = Path(sys.executable).with_name("eventvla")
-    res = subprocess.run([str(exe), "import-logs", str(sim_logs), "--output", str(tmp_path / "ds"), "use_videos=false",
-                          "workers=1"], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    res = subprocess.run([str(exe), "import-logs", str(sim_logs), "--output", str(tmp_path / "ds"), "workers=1"],
+                         capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     assert res.returncode == 0, res.stderr[-2000:]
-    for noise in ("Traceback", "libtorchcodec", "Map:"):
+    assert list((tmp_path / "ds" / "videos").rglob("*.mp4"))  # the encoder did run
+    for noise in ("Traceback", "libtorchcodec", "Map:", "Svt[", "moov atom"):
         assert noise not in res.stderr and noise not in res.stdout, noise
-    assert res.stdout.strip().splitlines()[-1].startswith("imported 2 episode(s)")
+    assert res.stderr.strip() == "", res.stderr[-2000:]  # no tty: no bar; nothing went wrong: nothing to say
+    assert res.stdout.strip().splitlines() == [res.stdout.strip()]
+    assert res.stdout.startswith("imported 2 episode(s)")
