@@ -39,7 +39,7 @@ def main() -> None:
         out = Path(tmp) / "run"
         cfg = load_config("train_base", TrainConfig, [
             f"dataset_root={root}", f"output_dir={out}", f"steps={args.steps}", f"batch_size={args.batch}",
-            "log_every=1", f"save_every={args.steps}", "policy.device=cpu", f"policy.image_size={args.image_size}"])
+            "log_every=1", f"checkpoint_every={args.steps}", "policy.device=cpu", f"policy.image_size={args.image_size}"])
         train(cfg)
         metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
         skip = min(5, args.steps // 3)  # warm-up steps (allocations, first batches)

@@ -12,7 +12,7 @@ episodes: static
 heldout_episodes: 0
 steps: 1000
 batch_size: 32
-save_every: 250
+checkpoint_every: 250
 optim:
   lr: 1.0e-3
   warmup_steps: 100

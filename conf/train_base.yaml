@@ -9,7 +9,7 @@ output_dir: runs/sim/base
 episodes: static
 steps: 5000
 batch_size: 32
-save_every: 500
+checkpoint_every: 500
 # augment.shift_px stays 0: 4 px shifts (of 64) made the base miss the cube by 55-112 mm at its
 # closest (10-26 mm without), seeds 1000-1005: with a fixed front camera the pixel position is the
 # cube's position.

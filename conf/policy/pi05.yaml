@@ -13,7 +13,7 @@ policy:
   device: auto
 steps: 30000
 batch_size: 32
-save_every: 1000
+checkpoint_every: 1000
 mixed_precision: bf16
 optim:
   lr: 2.5e-5

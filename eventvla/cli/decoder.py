@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
         Streams the pairs and looks features up by index, splits episodes into train/validation
         (seeded, per task and condition), fits Huber on log1p(score / scale), and reports validation
         regression error, Spearman correlation and event-vs-static AUROC (metrics.jsonl). Resumable:
-        rerun with the same output to continue from checkpoints/last.pt.
+        rerun with the same output to continue from checkpoints/last/.
         """
         from eventvla.events.train import TrainDecoderConfig
         from eventvla.events.train import train_decoder as run

@@ -43,6 +43,7 @@ from eventvla.events.shards import (
 )
 from eventvla.io import atomic_write_json, is_done
 from eventvla.keys import ACTION
+from eventvla.training import ensure_same_run
 
 RUN_FILE = "run.json"
 SEED_RULE = "int.from_bytes(blake2b(f'{seed}:{episode}:{anchor}', digest_size=8), 'little') >> 1"
@@ -161,19 +162,11 @@ def _open_output(cfg: BuildEventsConfig, out: Path, fingerprint: dict, world: in
     """Creates output_dir, or checks that it holds a build of the same config, checkpoint and world size."""
     if cfg.overwrite and out.exists():
         shutil.rmtree(out)
+    # config, checkpoint and world size (how episodes map to ranks) must be the build's own
+    ensure_same_run(out, {**fingerprint["config"], "checkpoint_sha256": fingerprint["checkpoint_sha256"],
+                          "world_size": world}, error=BuildEventsError)
     run_path = out / RUN_FILE
-    if run_path.is_file():
-        old = json.loads(run_path.read_text())
-        diff = [k for k in sorted(set(old["config"]) | set(fingerprint["config"]))
-                if old["config"].get(k) != fingerprint["config"].get(k)]
-        if old["checkpoint_sha256"] != fingerprint["checkpoint_sha256"]:
-            diff.append("checkpoint (sha256)")
-        if old.get("world_size") != world:
-            diff.append(f"world_size ({old.get('world_size')} before, {world} now)")
-        if diff:
-            raise BuildEventsError(f"{run_path}: output_dir holds a build with other {', '.join(diff)}; "
-                                   "resume with the same settings, use a new output_dir, or overwrite=true")
-    else:
+    if not run_path.is_file():
         atomic_write_json(run_path, {**fingerprint, "world_size": world})
 
 

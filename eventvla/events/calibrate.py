@@ -58,8 +58,6 @@ class CalibrateConfig:
         consecutive: Consecutive exceedances that declare an event.
         held_out_only: Use the decoder's validation episodes where possible (else every episode).
         estimator_every: Control steps between estimator evaluations (2 = 15 Hz at 30 Hz).
-        chunk_size: H; 0 = from the events manifest.
-        delay_steps: d (inference latency in control steps); 0 = from the events manifest.
         fps: Control / camera rate used when the events manifest records none.
         anchor_stride: Threshold on the static pairs of every n-th anchor (1 = all pairs).
         dynamic_anchor_stride: Dynamic episodes' pairs (figures and tables only) of every n-th anchor;
@@ -78,8 +76,6 @@ class CalibrateConfig:
     consecutive: int = 2
     held_out_only: bool = True
     estimator_every: int = 2
-    chunk_size: int = 0
-    delay_steps: int = 0
     fps: float = 30.0
     anchor_stride: int = 1
     dynamic_anchor_stride: int = 3
@@ -212,20 +208,21 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
 
     import torch
 
-    from eventvla.config import save_resolved, to_yaml
+    from eventvla.config import save_resolved, to_dict
     from eventvla.events.decoder import WEIGHTS_FILE, load_decoder
     from eventvla.events.shards import EventStore
     from eventvla.events.train import load_pairs, predict_pairs
     from eventvla.io import atomic_dir, atomic_write_json, is_done
     from eventvla.provenance import git_commit, sha256_file, versions
+    from eventvla.training import ensure_same_run, record_run
 
     out = Path(cfg.output_dir)
-    if is_done(out) and not cfg.overwrite:
-        saved = out / "config.yaml"
-        if saved.is_file() and saved.read_text() == to_yaml(cfg) and Path(cfg.thresholds_path).is_file():
-            log.info("%s: already complete, skipping", out)
-            return json.loads(Path(cfg.thresholds_path).read_text())
-        raise CalibrationError(f"{out}: holds a calibration with another config; pass overwrite=true")
+    same_run = {"config": to_dict(cfg), "ignore": ("overwrite", "threads", "batch_size")}
+    if not cfg.overwrite:
+        ensure_same_run(out, **same_run, error=CalibrationError, record=False)
+    if is_done(out) and not cfg.overwrite and Path(cfg.thresholds_path).is_file():
+        log.info("%s: already complete, skipping", out)
+        return json.loads(Path(cfg.thresholds_path).read_text())
     if cfg.consecutive < 1:
         raise CalibrationError(f"consecutive = {cfg.consecutive}: expected >= 1")
     torch.set_num_threads(cfg.threads)
@@ -235,11 +232,11 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
         raise CalibrationError(f"{cfg.decoder_dir}: no events_dir in its metadata; set events_dir=")
     store = EventStore(events_dir)
     fps = float(store.manifest.get("fps", cfg.fps))
-    H = cfg.chunk_size or int(store.manifest.get("chunk_size") or 0)
-    d = cfg.delay_steps or int(store.manifest.get("delay_steps") or 0)
+    # H and d are the events' own (build-events records them); thresholds.json carries them on to export
+    H, d = int(store.manifest.get("chunk_size") or 0), int(store.manifest.get("delay_steps") or 0)
     if H <= 0 or d <= 0:
-        raise CalibrationError(f"{events_dir}/manifest.json records no chunk_size/delay_steps; set chunk_size= "
-                               "and delay_steps=")
+        raise CalibrationError(f"{events_dir}/manifest.json: fields 'chunk_size' and 'delay_steps' missing; "
+                               "rebuild the events with `eventvla build-events`")
     held_out = set(meta["split"]["val"]) if cfg.held_out_only and "split" in meta else None
     warnings: list[str] = []
     if cfg.held_out_only and held_out is None:
@@ -289,6 +286,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
         atomic_write_json(tmp / "trigger_simulation.json", sims)
         atomic_write_json(tmp / "thresholds.json", doc)
         save_resolved(cfg, tmp)
+        record_run(tmp, **same_run)
         atomic_write_json(tmp / "_SUCCESS", {"tasks": tasks})
     atomic_write_json(cfg.thresholds_path, doc)
     return doc

@@ -11,7 +11,7 @@ positive training label, so typical static scores sit where log1p turns from lin
 
 Outputs (``output_dir``): ``decoder.safetensors`` + ``decoder.json`` (load with
 :func:`~eventvla.events.decoder.load_decoder`), ``metrics.jsonl`` (one line per evaluation),
-``metrics.json`` (final), ``split.json``, ``config.yaml``, ``checkpoints/last.pt`` (resume) and
+``metrics.json`` (final), ``split.json``, ``config.yaml``, ``checkpoints/last/`` (resume: model.safetensors + the training state of eventvla.training) and
 ``_SUCCESS``.
 
 Usage:
@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from eventvla.events.metrics import auroc, spearman
 log = logging.getLogger(__name__)
 
 #: Fields that may change between a run and its resume (they do not change what is learned so far).
+CHECKPOINT = "checkpoints/last"
 RESUMABLE_FIELDS = ("steps", "eval_every", "checkpoint_every", "threads", "resume", "overwrite", "progress",
                     "max_steps_per_run")
 
@@ -56,9 +56,10 @@ class TrainDecoderConfig:
         huber_delta: Huber transition point (log1p units).
         steps: Optimiser steps.
         batch_size: Pairs per step.
-        lr: AdamW peak learning rate (linear warm-up, cosine decay to 10%).
+        lr: AdamW peak learning rate (linear warm-up, cosine decay to ``lr * final_lr_ratio``).
         weight_decay: AdamW weight decay.
         warmup_steps: Linear warm-up steps.
+        final_lr_ratio: Learning rate at the last step, as a fraction of ``lr``.
         grad_clip: Gradient-norm clip (0 = off).
         shuffle_episodes: Episodes whose pairs are shuffled together (locality for the feature cache).
         eval_every: Validation every this many steps (and at the end).
@@ -69,7 +70,7 @@ class TrainDecoderConfig:
             anchor <= p and current >= p + round(reaction_delay_s * fps) for a perturbation frame p.
         fps: Frame rate used when the events manifest records none.
         threads: torch CPU threads.
-        resume: Continue from ``checkpoints/last.pt`` when present.
+        resume: Continue from ``checkpoints/last/`` when present.
         overwrite: Start over even when ``output_dir`` holds a finished or partial run.
         progress: Show a tqdm progress bar.
         max_steps_per_run: Stop (after a checkpoint) once this invocation has taken this many steps,
@@ -88,6 +89,7 @@ class TrainDecoderConfig:
     lr: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 100
+    final_lr_ratio: float = 0.1
     grad_clip: float = 1.0
     shuffle_episodes: int = 8
     eval_every: int = 500
@@ -274,35 +276,18 @@ def evaluate(model, store, val: dict[str, np.ndarray], positives: np.ndarray, cf
 
 
 # ------------------------------------------------------------------------------------------ stage
-def _comparable(cfg: TrainDecoderConfig) -> dict:
-    from eventvla.config import to_dict
-
-    d = to_dict(cfg)
-    for name in RESUMABLE_FIELDS:
-        d.pop(name, None)
-    return d
-
-
-def _lr_factor(step: int, cfg: TrainDecoderConfig) -> float:
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    frac = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
-
-
 def _prepare_output(out: Path, cfg: TrainDecoderConfig) -> None:
     """Refuses to mix runs: a resumable run must have been started with the same config."""
     import shutil
 
+    from eventvla.config import to_dict
+    from eventvla.training import ensure_same_run
+
     if cfg.overwrite and out.exists():
         shutil.rmtree(out)
-    saved = out / "run_config.json"
-    if saved.is_file():
-        if json.loads(saved.read_text()) != _comparable(cfg):
-            raise DecoderError(f"{out}: holds a run with another config ({saved}); pass overwrite=true to start "
-                               "over or use a new output_dir")
-        if not cfg.resume and (out / "checkpoints").exists():
-            raise DecoderError(f"{out}: holds a partial run and resume=false; pass overwrite=true")
+    ensure_same_run(out, to_dict(cfg), ignore=RESUMABLE_FIELDS, error=DecoderError)
+    if not cfg.resume and (out / CHECKPOINT).exists():
+        raise DecoderError(f"{out}: holds a partial run and resume=false; pass overwrite=true")
 
 
 def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
@@ -316,13 +301,15 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
         eventvla.events.shards.EventStoreError: the events directory is incomplete.
     """
     import torch
+    from safetensors.torch import load_file, save_file
     from tqdm import tqdm
 
     from eventvla.config import save_resolved
     from eventvla.events.decoder import EventDecoder, save_decoder
     from eventvla.events.shards import EventStore
-    from eventvla.io import atomic_write_bytes, atomic_write_json, atomic_write_text, is_done, mark_done
+    from eventvla.io import atomic_dir, atomic_write_json, atomic_write_text, is_done, mark_done
     from eventvla.provenance import git_commit, sha256_file, versions
+    from eventvla.training import STATE_JSON, load_training_state, save_training_state, warmup_cosine
 
     out = Path(cfg.output_dir)
     _prepare_output(out, cfg)
@@ -353,7 +340,6 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
         raise DecoderError(str(err)) from err
 
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "run_config.json", _comparable(cfg))
     save_resolved(cfg, out)
     atomic_write_json(out / "split.json", {"seed": cfg.seed, "val_fraction": cfg.val_fraction, **split})
     val = load_pairs(store, split["val"], cfg.val_anchor_stride)
@@ -362,29 +348,23 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     model = EventDecoder(dcfg)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, cfg))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(cfg.warmup_steps, cfg.steps, cfg.final_lr_ratio))
     state = {"step": 0, "epoch": 0, "batch_in_epoch": 0}
-    ckpt_path = out / "checkpoints" / "last.pt"
+    ckpt_path = out / CHECKPOINT
     history: list[dict] = []
-    if cfg.resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, weights_only=True)
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        state = {k: int(ckpt[k]) for k in state}
+    if cfg.resume and (ckpt_path / STATE_JSON).is_file():
+        model.load_state_dict(load_file(str(ckpt_path / "model.safetensors")))
+        counters = load_training_state(ckpt_path, opt, sched, error=DecoderError)  # safetensors + JSON
+        state = {k: int(counters[k]) for k in state}
         log.info("resuming %s at step %d", out, state["step"])
     if (out / "metrics.jsonl").is_file():  # evaluations after the checkpoint are redone
         history = [m for m in map(json.loads, (out / "metrics.jsonl").read_text().splitlines())
                    if m["step"] <= state["step"]]
 
     def checkpoint() -> None:
-        import io
-
-        buf = io.BytesIO()
-        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                    "torch_rng": torch.get_rng_state(), **state}, buf)
-        atomic_write_bytes(ckpt_path, buf.getvalue())
+        with atomic_dir(ckpt_path, overwrite=True) as tmp:
+            save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(tmp / "model.safetensors"))
+            save_training_state(tmp, opt, sched, dict(state))
 
     stop_at = min(cfg.steps, state["step"] + cfg.max_steps_per_run) if cfg.max_steps_per_run > 0 else cfg.steps
     bar = tqdm(total=cfg.steps, initial=state["step"], desc="train-decoder", disable=not cfg.progress)

@@ -3,7 +3,7 @@
 
 The loop runs under ``accelerate.Accelerator`` (the same code on one CPU and on several GPUs via
 ``accelerate launch``), logs to ``metrics.jsonl`` with a tqdm bar, writes resumable checkpoints
-atomically every ``save_every`` steps (trainable weights, optimizer, scheduler, step, RNG) and, at the
+atomically every ``checkpoint_every`` steps (trainable weights, optimizer, scheduler, step, RNG) and, at the
 end, a policy checkpoint in ``final/`` that ``eventvla.policy.adapter.load_policy`` reads.
 
 Usage:
@@ -14,8 +14,6 @@ Usage:
 from __future__ import annotations
 
 import json
-import math
-import random
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -25,12 +23,25 @@ from eventvla.errors import InputError
 from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.variants import PolicyConfig
+from eventvla.training import (
+    RUN_CONFIG,
+    STATE_JSON,
+    ensure_same_run,
+    load_training_state,
+    save_training_state,
+    seed_everything,
+    warmup_cosine,
+)
 
 NORMALIZATION = ("auto", "base", "dataset")
 
 
 class TrainError(InputError):
     """A dataset, base checkpoint, resume state or setting that training cannot use (the message names it)."""
+
+#: Keys that may change between the invocations of one run (budgets, bookkeeping, where the work runs).
+RESUMABLE_FIELDS = ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "num_workers", "resume",
+                    "max_steps_per_run", "cache_in_memory")
 
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
@@ -74,12 +85,12 @@ class TrainConfig:
         episodes: Which episodes to train on: ``static``, ``dynamic`` or ``all``.
         heldout_episodes: The last N selected episodes (by index) are held out for evaluation.
         steps, batch_size: Optimizer steps and per-process batch size.
-        save_every: Checkpoint period in steps; ``keep_checkpoints`` most recent are kept.
+        checkpoint_every: Checkpoint period in steps; ``keep_checkpoints`` most recent are kept.
         resume: Continue from the last checkpoint in ``output_dir`` when there is one.
         mixed_precision: Accelerate's ``no`` | ``bf16`` | ``fp16``.
         cache_in_memory: Serve the training items from memory (``eventvla.policy.memory``; image
             datasets only, video datasets always stream through lerobot).
-        max_steps_this_run: Stop after this many steps in this invocation, leaving a checkpoint to
+        max_steps_per_run: Stop after this many steps in this invocation, leaving a checkpoint to
             resume from (time-sliced training on a shared machine); 0 = run to ``steps``.
         normalization: Whose normalisation statistics the policy trains in. ``dataset``: this
             dataset's; ``base``: the base checkpoint's (``init_from``; an error when its state or
@@ -97,14 +108,14 @@ class TrainConfig:
     heldout_episodes: int = 0
     steps: int = 3000
     batch_size: int = 32
-    save_every: int = 500
+    checkpoint_every: int = 500
     keep_checkpoints: int = 2
     log_every: int = 10
     num_workers: int = 0
     seed: int = 0
     resume: bool = True
     mixed_precision: str = "no"
-    max_steps_this_run: int = 0
+    max_steps_per_run: int = 0
     cache_in_memory: bool = True
     normalization: str = "auto"
     augment: AugmentSettings = field(default_factory=AugmentSettings)
@@ -113,22 +124,9 @@ class TrainConfig:
     lora: LoraSettings = field(default_factory=LoraSettings)
 
 
-def lr_lambda(optim: OptimSettings, total_steps: int):
-    """The schedule's multiplier of ``optim.lr`` at a step."""
-
-    def f(step: int) -> float:
-        if step < optim.warmup_steps:
-            return (step + 1) / optim.warmup_steps
-        span = max(total_steps - optim.warmup_steps, 1)
-        progress = min((step - optim.warmup_steps) / span, 1.0)
-        return optim.final_lr_ratio + (1 - optim.final_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
-
-    return f
-
-
 def train(cfg: TrainConfig) -> Path:
     """Trains (or resumes) and writes ``<output_dir>/final``; returns that directory (or, when stopped
-    early by ``max_steps_this_run``, the checkpoint to resume from).
+    early by ``max_steps_per_run``, the checkpoint to resume from).
 
     Raises:
         TrainError: bad dataset, base checkpoint or settings (message names them).
@@ -137,7 +135,7 @@ def train(cfg: TrainConfig) -> Path:
     from accelerate import Accelerator, DataLoaderConfiguration
     from tqdm import tqdm
 
-    from eventvla.config import save_resolved
+    from eventvla.config import save_resolved, to_dict
     from eventvla.episodes import read_episode_infos
     from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
     from eventvla.policy import adapter
@@ -153,6 +151,9 @@ def train(cfg: TrainConfig) -> Path:
     out = Path(cfg.output_dir)
     if is_done(out):
         raise TrainError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
+    if not cfg.resume:
+        (out / RUN_CONFIG).unlink(missing_ok=True)  # starting over: the folder's earlier run is not this one
+    ensure_same_run(out, to_dict(cfg), ignore=RESUMABLE_FIELDS, error=TrainError)
     if cfg.normalization not in NORMALIZATION:
         raise TrainError(f"normalization={cfg.normalization!r}, expected one of {NORMALIZATION}")
     if cfg.normalization == "base" and not cfg.init_from:
@@ -169,7 +170,7 @@ def train(cfg: TrainConfig) -> Path:
                             f"'{cfg.policy.variant}' (policy={cfg.policy.variant}); pick policy={base_meta['variant']}")
     accelerator = Accelerator(cpu=cfg.policy.device == "cpu", mixed_precision=cfg.mixed_precision,
                               dataloader_config=DataLoaderConfiguration(use_seedable_sampler=True))
-    _seed_everything(cfg.seed + accelerator.process_index)
+    seed_everything(cfg.seed + accelerator.process_index)
 
     try:
         selected = select_episodes(cfg.dataset_root, cfg.episodes)
@@ -210,7 +211,7 @@ def train(cfg: TrainConfig) -> Path:
     names = [n for n, p in policy.named_parameters() if p.requires_grad]
     o = cfg.optim
     optimizer = torch.optim.AdamW(params, lr=o.lr, betas=(o.beta1, o.beta2), eps=o.eps, weight_decay=o.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(o, cfg.steps))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(o.warmup_steps, cfg.steps, o.final_lr_ratio))
     loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
                                          num_workers=cfg.num_workers,
                                          generator=torch.Generator().manual_seed(cfg.seed))
@@ -236,7 +237,7 @@ def train(cfg: TrainConfig) -> Path:
                disable=not accelerator.is_local_main_process, dynamic_ncols=True)
     t0, window_loss, window_n = time.perf_counter(), 0.0, 0
     epoch = step // len(loader)
-    stop_at = min(cfg.steps, step + cfg.max_steps_this_run) if cfg.max_steps_this_run else cfg.steps
+    stop_at = min(cfg.steps, step + cfg.max_steps_per_run) if cfg.max_steps_per_run else cfg.steps
     while step < stop_at:
         loader.set_epoch(epoch)
         skip = step - epoch * len(loader)
@@ -264,7 +265,7 @@ def train(cfg: TrainConfig) -> Path:
                     with open(out / METRICS, "a") as f:
                         f.write(json.dumps(record) + "\n")
                 window_loss, window_n = 0.0, 0
-            if step % cfg.save_every == 0 or step == stop_at:
+            if step % cfg.checkpoint_every == 0 or step == stop_at:
                 accelerator.wait_for_everyone()
                 if accelerator.is_main_process:
                     _save_checkpoint(out, step, policy, names, optimizer, scheduler, seen, cfg.keep_checkpoints)
@@ -298,45 +299,7 @@ def _feature_mismatch(handle, features: dict) -> str:
     return ""
 
 
-def _seed_everything(seed: int) -> None:
-    import numpy as np
-    import torch
-
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def _rng_state() -> dict:
-    """Every RNG's state as tensors and plain numbers (loadable with ``weights_only=True``: no pickle)."""
-    import numpy as np
-    import torch
-
-    kind, key, pos, has_gauss, gauss = np.random.get_state()
-    version, internal, py_gauss = random.getstate()
-    return {"torch": torch.get_rng_state(),
-            "numpy": {"kind": kind, "key": torch.from_numpy(key.astype(np.int64)), "pos": int(pos),
-                      "has_gauss": int(has_gauss), "gauss": float(gauss)},
-            "python": {"version": int(version), "internal": torch.tensor(internal, dtype=torch.int64),
-                       "gauss": py_gauss},
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
-
-
-def _set_rng_state(state: dict) -> None:
-    import numpy as np
-    import torch
-
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state((n["kind"], n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    p = state["python"]
-    random.setstate((p["version"], tuple(int(x) for x in p["internal"].tolist()), p["gauss"]))
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
 def _save_checkpoint(out: Path, step: int, policy, names, optimizer, scheduler, seen, keep: int) -> Path:
-    import torch
     from safetensors.torch import save_file
 
     from eventvla.io import atomic_dir, atomic_write_json
@@ -346,9 +309,7 @@ def _save_checkpoint(out: Path, step: int, policy, names, optimizer, scheduler, 
     params = dict(policy.named_parameters())
     with atomic_dir(target, overwrite=True) as tmp:
         save_file({n: params[n].detach().cpu().contiguous() for n in names}, str(tmp / "trainable.safetensors"))
-        torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "rng": _rng_state()},
-                   tmp / "training_state.pt")
-        atomic_write_json(tmp / "state.json", {"step": step, "episodes_seen": sorted(seen)})
+        save_training_state(tmp, optimizer, scheduler, {"step": step, "episodes_seen": sorted(seen)})
     atomic_write_json(root / LAST, {"checkpoint": target.name, "step": step})
     for old in sorted(root.glob("step_*"))[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
@@ -360,7 +321,7 @@ def _last_checkpoint(out: Path) -> Path | None:
     if not pointer.is_file():
         return None
     path = out / CHECKPOINTS / json.loads(pointer.read_text())["checkpoint"]
-    return path if (path / "state.json").is_file() else None
+    return path if (path / STATE_JSON).is_file() else None
 
 
 def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[int, set]:
@@ -376,16 +337,8 @@ def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[i
     with torch.no_grad():
         for n, w in weights.items():
             params[n].copy_(w.to(params[n].device))
-    try:  # tensors and plain containers only: a tampered file cannot run code while it loads
-        state = torch.load(path / "training_state.pt", weights_only=True)
-    except Exception as err:  # noqa: BLE001 (torch raises UnpicklingError or RuntimeError, by version)
-        raise TrainError(f"{path / 'training_state.pt'}: not a plain tensor checkpoint (refused to unpickle "
-                        f"it: {str(err).splitlines()[0]}); resume=false or a new output_dir starts over") from err
-    optimizer.load_state_dict(state["optimizer"])
-    scheduler.load_state_dict(state["scheduler"])
-    _set_rng_state(state["rng"])
-    meta = json.loads((path / "state.json").read_text())
-    return int(meta["step"]), set(meta.get("episodes_seen", []))
+    counters = load_training_state(path, optimizer, scheduler, error=TrainError)  # safetensors + JSON, no pickle
+    return int(counters["step"]), set(counters.get("episodes_seen", []))
 
 
 def _truncate_metrics(path: Path, step: int) -> None:

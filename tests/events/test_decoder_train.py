@@ -78,7 +78,7 @@ def test_trains_on_shards_learns_and_writes_artifacts(events, tmp_path):
     metrics = train_decoder(cfg)
     out = tmp_path / "dec"
     for name in ("decoder.safetensors", "decoder.json", "metrics.json", "metrics.jsonl", "split.json",
-                 "config.yaml", "checkpoints/last.pt", "_SUCCESS"):
+                 "config.yaml", "checkpoints/last/model.safetensors", "checkpoints/last/training_state.json", "_SUCCESS"):
         assert (out / name).is_file(), name
     lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in lines] == [20, 40]

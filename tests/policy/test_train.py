@@ -32,7 +32,7 @@ def _metrics(run):
 def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dataset, tmp_path):
     base = tmp_path / "base"
     train(load_config("train_base", TrainConfig, [
-        *FAST, f"dataset_root={dataset}", f"output_dir={base}", "steps=8", "save_every=4",
+        *FAST, f"dataset_root={dataset}", f"output_dir={base}", "steps=8", "checkpoint_every=4",
         "optim.lr=3e-3", "optim.warmup_steps=1", "augment.shift_px=2"]))
     losses = [m["loss"] for m in _metrics(base)]
     assert len(losses) == 8
@@ -41,8 +41,8 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
 
     run = tmp_path / "finetune"
     args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", f"init_from={base}", "steps=4",
-            "save_every=2", "heldout_episodes=1", "lora.r=4", "lora.alpha=8"]
-    stopped = train(load_config("finetune", TrainConfig, [*args, "max_steps_this_run=2"]))
+            "checkpoint_every=2", "heldout_episodes=1", "lora.r=4", "lora.alpha=8"]
+    stopped = train(load_config("finetune", TrainConfig, [*args, "max_steps_per_run=2"]))
     assert stopped.name == "step_00000002" and not (run / "final").exists()
     assert json.loads((run / "checkpoints" / "last.json").read_text())["step"] == 2
     final = train(load_config("finetune", TrainConfig, args))
@@ -116,7 +116,7 @@ def test_finetune_from_another_variant_fails_clearly(dataset, tmp_path):
 
     base = tmp_path / "base"
     train(load_config("train_base", TrainConfig, [*FAST, f"dataset_root={dataset}", f"output_dir={base}",
-                                                  "steps=1", "save_every=1"]))
+                                                  "steps=1", "checkpoint_every=1"]))
     with pytest.raises(TrainError, match="variant is 'tiny', expected 'pi05'"):
         train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", f"init_from={base}",
                                                     "policy=pi05", "policy.device=cpu", f"output_dir={tmp_path / 'f'}"]))
@@ -140,10 +140,10 @@ def test_pi05_variant_builds_on_meta_with_lora():
 def test_finetune_with_dataset_normalization_replaces_the_base_stats(dataset, tmp_path):
     base = tmp_path / "base"
     train(load_config("train_base", TrainConfig, [*FAST, f"dataset_root={dataset}", f"output_dir={base}",
-                                                  "steps=1", "save_every=1", "episodes=all"]))
+                                                  "steps=1", "checkpoint_every=1", "episodes=all"]))
     run = tmp_path / "ft"
     final = train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", f"init_from={base}",
-                                                        f"output_dir={run}", "steps=1", "save_every=1",
+                                                        f"output_dir={run}", "steps=1", "checkpoint_every=1",
                                                         "normalization=dataset"]))
     assert json.loads((final / "eventvla.json").read_text())["normalization"] == "dataset"
     # static episodes only vs the base's all episodes: other quantiles
@@ -170,31 +170,34 @@ def test_random_shift_moves_content_and_is_training_only():
 
 def test_resume_refuses_a_tampered_training_state_without_running_it(dataset, tmp_path):
     import os
+    import pickle
 
     from eventvla.policy.train import TrainError
 
     run = tmp_path / "base"
-    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", "steps=4", "save_every=2"]
-    train(load_config("train_base", TrainConfig, [*args, "max_steps_this_run=2"]))
-    state = run / "checkpoints" / "step_00000002" / "training_state.pt"
-    assert torch.load(state, weights_only=True)["rng"]["numpy"]["kind"] == "MT19937"  # plain tensors
-    import random
-
-    import numpy as np
-
-    from eventvla.policy.train import _rng_state, _set_rng_state
-
-    saved = _rng_state()
-    drawn = (random.random(), float(np.random.rand()), float(torch.rand(1)))
-    _set_rng_state(saved)
-    assert (random.random(), float(np.random.rand()), float(torch.rand(1))) == drawn  # restored exactly
+    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", "steps=4", "checkpoint_every=2"]
+    train(load_config("train_base", TrainConfig, [*args, "max_steps_per_run=2"]))
+    ckpt = run / "checkpoints" / "step_00000002"
+    assert sorted(p.name for p in ckpt.iterdir()) == ["trainable.safetensors", "training_state.json",
+                                                      "training_state.safetensors"]  # no pickle anywhere
     marker = tmp_path / "code_ran"
 
     class Payload:
         def __reduce__(self):
             return os.system, (f"touch {marker}",)
 
-    torch.save({"optimizer": Payload()}, state)
-    with pytest.raises(TrainError, match="training_state.pt: not a plain tensor checkpoint"):
+    (ckpt / "training_state.safetensors").write_bytes(pickle.dumps({"optimizer": Payload()}))
+    with pytest.raises(TrainError, match="training_state.safetensors.*not an eventvla training state|"
+                                         "not an eventvla training state"):
         train(load_config("train_base", TrainConfig, args))
     assert not marker.exists()
+
+
+def test_resume_refuses_a_run_of_another_config_naming_the_key(dataset, tmp_path):
+    from eventvla.policy.train import TrainError
+
+    run = tmp_path / "base"
+    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", "steps=4", "checkpoint_every=2"]
+    train(load_config("train_base", TrainConfig, [*args, "max_steps_per_run=2"]))
+    with pytest.raises(TrainError, match=r"another config .*optim.lr|another config .*optim"):
+        train(load_config("train_base", TrainConfig, [*args, "optim.lr=0.5"]))
