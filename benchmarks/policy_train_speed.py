@@ -38,7 +38,7 @@ def main() -> None:
         root = make_synthetic_dataset(Path(tmp) / "ds", n_static=8, n_dynamic=0, frames=60)
         out = Path(tmp) / "run"
         cfg = load_config("train_base", TrainConfig, [
-            f"dataset_root={root}", f"output_dir={out}", f"steps={args.steps}", f"batch_size={args.batch}",
+            f"dataset_dir={root}", f"output_dir={out}", f"steps={args.steps}", f"batch_size={args.batch}",
             "log_every=1", f"checkpoint_every={args.steps}", "policy.device=cpu", f"policy.image_size={args.image_size}"])
         train(cfg)
         metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]

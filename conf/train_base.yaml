@@ -4,17 +4,5 @@ defaults:
   - _schema
   - _self_
   - policy: tiny
-dataset_root: runs/sim/base_corpus
-output_dir: runs/sim/base
-episodes: static
+dataset_dir: runs/sim/base_corpus
 steps: 5000
-batch_size: 32
-checkpoint_every: 500
-# augment.shift_px stays 0: 4 px shifts (of 64) made the base miss the cube by 55-112 mm at its
-# closest (10-26 mm without), seeds 1000-1005: with a fixed front camera the pixel position is the
-# cube's position.
-optim:
-  lr: 1.0e-3
-  warmup_steps: 200
-lora:
-  enabled: false

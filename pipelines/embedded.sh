@@ -41,18 +41,18 @@ stage() {
 # --- the base policy (cached by the hash of the configs that produce it) -----------------------
 base_key=$( { $EV sim record --print-config "${BASE_RECORD[@]}" output_dir=@;
               $EV import-logs --print-config "${IMPORT[@]}" output_dir=@;
-              $EV train-base --print-config "${TRAIN_BASE[@]}" dataset_root=@ output_dir=@; } | sha256sum | cut -c1-16)
+              $EV train-base --print-config "${TRAIN_BASE[@]}" dataset_dir=@ output_dir=@; } | sha256sum | cut -c1-16)
 BASE=${EVENTVLA_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/eventvla}/base/$base_key
 mkdir -p "$BASE"
 stage base-record "$BASE/logs/record_summary.json" $EV sim record "${BASE_RECORD[@]}" output_dir="$BASE/logs"
 stage base-import "$BASE/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$BASE/logs]" output_dir="$BASE/dataset"
-stage train-base "$BASE/train/_SUCCESS" $EV train-base "${TRAIN_BASE[@]}" dataset_root="$BASE/dataset" output_dir="$BASE/train"
+stage train-base "$BASE/train/_SUCCESS" $EV train-base "${TRAIN_BASE[@]}" dataset_dir="$BASE/dataset" output_dir="$BASE/train"
 ln -sfn "$BASE/train/final" "$RUN/base"
 
 # --- the method on this run's demonstrations ---------------------------------------------------
 stage record "$RUN/sim_logs/record_summary.json" $EV sim record "${RECORD[@]}" output_dir="$RUN/sim_logs"
 stage import "$RUN/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$RUN/sim_logs]" output_dir="$RUN/dataset"
-stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${FINETUNE[@]}" dataset_root="$RUN/dataset" \
+stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${FINETUNE[@]}" dataset_dir="$RUN/dataset" \
   init_from="$RUN/base" output_dir="$RUN/finetune"
 stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" dataset_dir="$RUN/dataset" \
   checkpoint="$RUN/finetune/final" output_dir="$RUN/events"

@@ -1,8 +1,8 @@
 """``eventvla train-base`` and ``eventvla finetune``: one training loop, two configs.
 
 Usage:
-    eventvla train-base dataset_root=runs/x/base_corpus output_dir=runs/x/base steps=3000
-    eventvla finetune dataset_root=runs/x/dataset init_from=runs/x/base output_dir=runs/x/finetune
+    eventvla train-base dataset_dir=runs/x/base_corpus output_dir=runs/x/base steps=3000
+    eventvla finetune dataset_dir=runs/x/dataset init_from=runs/x/base output_dir=runs/x/finetune
     accelerate launch -m eventvla.cli finetune policy=pi05 ...     # several GPUs
 """
 

@@ -93,7 +93,7 @@ def register(app: typer.Typer) -> None:
     @app.command("replay-log")
     def replay_log(bundle: Bundle = None,
                    dataset: Annotated[str | None, typer.Option("--dataset", "-d", help="LeRobot dataset folder "
-                                                               "(sets dataset).")] = None,
+                                                               "(sets dataset_dir).")] = None,
                    output: Output = None, print_config: PrintConfig = False, overrides: Overrides = None) -> None:
         """Open-loop replay of a recorded episode through the bundle: where the estimator fires.
 
@@ -115,4 +115,4 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"wrote {Path(cfg.output_dir)}/episode_{doc['episode']:06d}.json|png")
 
         execute("replay_log", ReplayLogConfig, report, overrides, print_config,
-                extra=as_overrides(bundle_dir=bundle, dataset=dataset, output_dir=output))
+                extra=as_overrides(bundle_dir=bundle, dataset_dir=dataset, output_dir=output))

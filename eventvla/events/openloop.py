@@ -13,7 +13,7 @@ perturbation to the next event) and ``episode_<i>.png`` (score over time, thresh
 perturbation marks).
 
 Usage:
-    result = replay_log(ReplayLogConfig(bundle_dir="runs/sim/bundle", dataset="runs/sim/dataset", episode=41))
+    result = replay_log(ReplayLogConfig(bundle_dir="runs/sim/bundle", dataset_dir="runs/sim/dataset", episode=41))
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ class ReplayLogConfig:
     """``eventvla replay-log`` (``conf/replay_log.yaml``).
 
     Attributes:
-        run_dir: Pipeline run folder; ``bundle_dir``, ``dataset`` and ``output_dir`` default into it.
+        run_dir: Pipeline run folder; ``bundle_dir``, ``dataset_dir`` and ``output_dir`` default into it.
         bundle_dir: Deployment bundle folder.
-        dataset: LeRobot v3 dataset folder with the eventvla sidecar (``eventvla import-logs``).
+        dataset_dir: LeRobot v3 dataset folder with the eventvla sidecar (``eventvla import-logs``).
         episode: Episode index; None = the first dynamic episode of the sidecar.
         threshold_task: Whose threshold applies; None = the episode's task.
         output_dir: Where the JSON and the PNG go.
@@ -46,7 +46,7 @@ class ReplayLogConfig:
 
     run_dir: str = "runs/sim"
     bundle_dir: str = "${run_dir}/bundle"
-    dataset: str = "${run_dir}/dataset"
+    dataset_dir: str = "${run_dir}/dataset"
     episode: int | None = None
     threshold_task: str | None = None
     output_dir: str = "${run_dir}/replay/open_loop"
@@ -134,7 +134,7 @@ def replay_log(cfg: ReplayLogConfig) -> dict[str, Any]:
     from eventvla.runtime.bundle import load_bundle
 
     bundle = load_bundle(cfg.bundle_dir)
-    root = Path(cfg.dataset)
+    root = Path(cfg.dataset_dir)
     frames, actions, info, fps = _load_episode(root, cfg.episode)
     task = cfg.threshold_task or info.task
     threshold = bundle.threshold(task)

@@ -7,7 +7,7 @@ atomically every ``checkpoint_every`` steps (trainable weights, optimizer, sched
 end, a policy checkpoint in ``final/`` that ``eventvla.policy.adapter.load_policy`` reads.
 
 Usage:
-    cfg = load_config("finetune", TrainConfig, ["dataset_root=runs/x/dataset", "init_from=runs/x/base"])
+    cfg = load_config("finetune", TrainConfig, ["dataset_dir=runs/x/dataset", "init_from=runs/x/base"])
     train(cfg)
 """
 
@@ -79,7 +79,7 @@ class TrainConfig:
     """One training run (``conf/train_base.yaml``, ``conf/finetune.yaml``).
 
     Attributes:
-        dataset_root: LeRobot v3 dataset with the eventvla sidecar.
+        dataset_dir: LeRobot v3 dataset with the eventvla sidecar (the same key in every stage).
         output_dir: Run directory: checkpoints/, metrics.jsonl, config.yaml, final/, _SUCCESS.
         init_from: Base policy checkpoint (or run dir) to start from; empty = new weights.
         episodes: Which episodes to train on: ``static``, ``dynamic`` or ``all``.
@@ -101,7 +101,7 @@ class TrainConfig:
         augment: Training-time image augmentation (random shifts); inference never augments.
     """
 
-    dataset_root: str = "runs/sim/dataset"
+    dataset_dir: str = "runs/sim/dataset"
     output_dir: str = "runs/sim/base"
     init_from: str = ""
     episodes: str = "static"
@@ -173,12 +173,12 @@ def train(cfg: TrainConfig) -> Path:
     seed_everything(cfg.seed + accelerator.process_index)
 
     try:
-        selected = select_episodes(cfg.dataset_root, cfg.episodes)
-        tasks = {e.episode_index: e.task for e in read_episode_infos(cfg.dataset_root)}
+        selected = select_episodes(cfg.dataset_dir, cfg.episodes)
+        tasks = {e.episode_index: e.task for e in read_episode_infos(cfg.dataset_dir)}
         train_eps, heldout = split_heldout(selected, cfg.heldout_episodes, tasks)
-        dataset = open_dataset(cfg.dataset_root, train_eps, cfg.policy.chunk_size, in_memory=cfg.cache_in_memory)
+        dataset = open_dataset(cfg.dataset_dir, train_eps, cfg.policy.chunk_size, in_memory=cfg.cache_in_memory)
     except (FileNotFoundError, ValueError) as err:
-        raise TrainError(f"dataset_root={cfg.dataset_root}: {err}") from err
+        raise TrainError(f"dataset_dir={cfg.dataset_dir}: {err}") from err
     stats = policy_stats(dataset, cfg.policy.chunk_size, cfg.policy.use_relative_actions)
     features = dataset.meta.features
 
@@ -216,7 +216,7 @@ def train(cfg: TrainConfig) -> Path:
                                          num_workers=cfg.num_workers,
                                          generator=torch.Generator().manual_seed(cfg.seed))
     if len(loader) == 0:
-        raise TrainError(f"dataset_root={cfg.dataset_root}: {len(dataset)} frames < batch_size={cfg.batch_size}")
+        raise TrainError(f"dataset_dir={cfg.dataset_dir}: {len(dataset)} frames < batch_size={cfg.batch_size}")
     model, optimizer, loader, scheduler = accelerator.prepare(policy, optimizer, loader, scheduler)
     augment = ImageAugment(cfg.augment, seed=cfg.seed + accelerator.process_index)
 
@@ -225,7 +225,7 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.resume and last is not None:
         step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler)
         _truncate_metrics(out / METRICS, step)
-    run_info = {"dataset_root": str(Path(cfg.dataset_root).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
+    run_info = {"dataset_root": str(Path(cfg.dataset_dir).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
                 "trainable_parameters": sum(p.numel() for p in params),
                 "total_parameters": handle.num_parameters(), "resumed_from_step": step,
                 "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px}}

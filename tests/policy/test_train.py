@@ -32,7 +32,7 @@ def _metrics(run):
 def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dataset, tmp_path):
     base = tmp_path / "base"
     train(load_config("train_base", TrainConfig, [
-        *FAST, f"dataset_root={dataset}", f"output_dir={base}", "steps=8", "checkpoint_every=4",
+        *FAST, f"dataset_dir={dataset}", f"output_dir={base}", "steps=8", "checkpoint_every=4",
         "optim.lr=3e-3", "optim.warmup_steps=1", "augment.shift_px=2"]))
     losses = [m["loss"] for m in _metrics(base)]
     assert len(losses) == 8
@@ -40,7 +40,7 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     assert (base / "_SUCCESS").is_file() and (base / "final" / "eventvla.json").is_file()
 
     run = tmp_path / "finetune"
-    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", f"init_from={base}", "steps=4",
+    args = [*FAST, f"dataset_dir={dataset}", f"output_dir={run}", f"init_from={base}", "steps=4",
             "checkpoint_every=2", "heldout_episodes=1", "lora.r=4", "lora.alpha=8"]
     stopped = train(load_config("finetune", TrainConfig, [*args, "max_steps_per_run=2"]))
     assert stopped.name == "step_00000002" and not (run / "final").exists()
@@ -107,7 +107,7 @@ def test_lora_without_a_base_is_refused(dataset, tmp_path):
     from eventvla.policy.train import TrainError
 
     with pytest.raises(TrainError, match="init_from"):
-        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", "init_from=",
+        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", "init_from=",
                                                     f"output_dir={tmp_path / 'x'}"]))
 
 
@@ -115,10 +115,10 @@ def test_finetune_from_another_variant_fails_clearly(dataset, tmp_path):
     from eventvla.policy.train import TrainError
 
     base = tmp_path / "base"
-    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_root={dataset}", f"output_dir={base}",
+    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"output_dir={base}",
                                                   "steps=1", "checkpoint_every=1"]))
     with pytest.raises(TrainError, match="variant is 'tiny', expected 'pi05'"):
-        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", f"init_from={base}",
+        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"init_from={base}",
                                                     "policy=pi05", "policy.device=cpu", f"output_dir={tmp_path / 'f'}"]))
 
 
@@ -139,10 +139,10 @@ def test_pi05_variant_builds_on_meta_with_lora():
 
 def test_finetune_with_dataset_normalization_replaces_the_base_stats(dataset, tmp_path):
     base = tmp_path / "base"
-    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_root={dataset}", f"output_dir={base}",
+    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"output_dir={base}",
                                                   "steps=1", "checkpoint_every=1", "episodes=all"]))
     run = tmp_path / "ft"
-    final = train(load_config("finetune", TrainConfig, [*FAST, f"dataset_root={dataset}", f"init_from={base}",
+    final = train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"init_from={base}",
                                                         f"output_dir={run}", "steps=1", "checkpoint_every=1",
                                                         "normalization=dataset"]))
     assert json.loads((final / "eventvla.json").read_text())["normalization"] == "dataset"
@@ -175,7 +175,7 @@ def test_resume_refuses_a_tampered_training_state_without_running_it(dataset, tm
     from eventvla.policy.train import TrainError
 
     run = tmp_path / "base"
-    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", "steps=4", "checkpoint_every=2"]
+    args = [*FAST, f"dataset_dir={dataset}", f"output_dir={run}", "steps=4", "checkpoint_every=2"]
     train(load_config("train_base", TrainConfig, [*args, "max_steps_per_run=2"]))
     ckpt = run / "checkpoints" / "step_00000002"
     assert sorted(p.name for p in ckpt.iterdir()) == ["trainable.safetensors", "training_state.json",
@@ -197,7 +197,7 @@ def test_resume_refuses_a_run_of_another_config_naming_the_key(dataset, tmp_path
     from eventvla.policy.train import TrainError
 
     run = tmp_path / "base"
-    args = [*FAST, f"dataset_root={dataset}", f"output_dir={run}", "steps=4", "checkpoint_every=2"]
+    args = [*FAST, f"dataset_dir={dataset}", f"output_dir={run}", "steps=4", "checkpoint_every=2"]
     train(load_config("train_base", TrainConfig, [*args, "max_steps_per_run=2"]))
     with pytest.raises(TrainError, match=r"another config .*optim.lr|another config .*optim"):
         train(load_config("train_base", TrainConfig, [*args, "optim.lr=0.5"]))

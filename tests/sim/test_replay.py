@@ -138,7 +138,7 @@ def test_open_loop_replay_of_a_dataset_episode(run_dir, tmp_path):  # noqa: F811
     pert = json.loads((ds / "meta/eventvla_episodes.jsonl").read_text().splitlines()[1])["perturbation_frames"]
     docs = {}
     for value in (0.0, 1e9):
-        cfg = ReplayLogConfig(bundle_dir=str(bundle_with_threshold(run_dir, tmp_path, value)), dataset=str(ds),
+        cfg = ReplayLogConfig(bundle_dir=str(bundle_with_threshold(run_dir, tmp_path, value)), dataset_dir=str(ds),
                               threshold_task="pick_place", output_dir=str(tmp_path / f"ol{value:g}"))
         docs[value] = replay_log(cfg)
         assert (tmp_path / f"ol{value:g}" / "episode_000001.png").stat().st_size > 1000
