@@ -8,10 +8,11 @@ episodes are used and a warning is recorded in ``thresholds.json``. A task witho
 episode is an error.
 
 Runtime simulation (:func:`simulate_episode`, one held-out episode at a time, decoder scores from
-stored features, no policy, the timing of ``eventvla.runtime.loop``): an inference starts from
+stored features, no policy; it drives ``eventvla.runtime.loop.Runtime`` itself, with an estimator
+that looks the features up by frame, so the timing is the runtime's own): an inference starts from
 frame a (the anchor, a = 0 first); its chunk arrives d steps later, and from that arrival the
 estimator scores (anchor, frame a + k) every e = ``estimator_every`` steps, k = d, d + e, ... < H
-(estimation never overlaps inference). The :class:`~eventvla.events.trigger.EventTrigger` rule
+(estimation never overlaps inference). The :class:`~eventvla.runtime.trigger.EventTrigger` rule
 fires on ``consecutive`` exceedances in a row: an inference starts at once from that frame, the
 next anchor. Without an event the next inference starts H - d steps after the arrival (the
 largest stall-free gap), i.e. at a + H. Reported: false triggers per minute on static episodes and, per
@@ -34,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from eventvla.events.decoder import DecoderError
-from eventvla.events.trigger import EventTrigger
 
 log = logging.getLogger(__name__)
 
@@ -161,27 +161,32 @@ def simulate_episode(score_fn: Callable[[int, np.ndarray], np.ndarray], num_fram
     Returns:
         The anchors (inference observations), the trigger frames and the number of evaluations.
     """
-    offsets = np.asarray(evaluation_offsets(chunk_size, delay_steps, estimator_every))
-    trigger = EventTrigger(threshold, consecutive)
-    sim, anchor = SimulatedEpisode(), 0
-    while anchor < num_frames - 1:
-        sim.anchors.append(anchor)
-        frames = anchor + offsets[anchor + offsets < num_frames]
-        if len(frames) == 0:
-            break
-        trigger.reset()
-        fired = None
-        for frame, score in zip(frames, score_fn(anchor, frames), strict=True):
-            sim.evaluations += 1
-            if trigger.update(float(score)):
-                fired = int(frame)
-                break
-        if fired is not None:
-            sim.triggers.append(fired)
-            anchor = fired
-        else:
-            anchor += chunk_size  # arrival at anchor + d, then H - d steps of the chunk
-    return sim
+    from eventvla.events.openloop import RecordedEpisode
+    from eventvla.runtime.clock import SimClock
+    from eventvla.runtime.loop import ChunkResult, Runtime, run_episode
+    from eventvla.runtime.schedulers import SchedulerConfig, build_scheduler
+
+    evaluation_offsets(chunk_size, delay_steps, estimator_every)  # checks the parameters
+    control_hz = 30.0  # any rate: only the ratio estimator_every matters here
+    cfg = SchedulerConfig(name="event", horizon=chunk_size, delay_steps=delay_steps, consecutive=consecutive,
+                          control_hz=control_hz, estimator_hz=control_hz / estimator_every)
+
+    class FrameScores:  # the estimator over stored features: an observation is a frame index
+        def encode(self, frame: int) -> int:
+            return int(frame)
+
+        def score(self, anchor: int, frame: int) -> float:
+            return float(score_fn(anchor, np.asarray([frame]))[0])
+
+    def no_chunk(request) -> ChunkResult:  # the actions do not matter here, the timing does
+        return ChunkResult(actions=np.zeros((chunk_size, 1), np.float32))
+
+    runtime = Runtime(build_scheduler(cfg, threshold), no_chunk, FrameScores(), SimClock(control_hz),
+                      hold_fn=lambda frame: np.zeros(1, np.float32))
+    ticks = run_episode(RecordedEpisode(list(range(num_frames))), runtime, max_steps=num_frames).records["ticks"]
+    return SimulatedEpisode(anchors=[t["tick"] for t in ticks if t["started"] and t["tick"] < num_frames - 1],
+                            triggers=[t["tick"] for t in ticks if t["started"] == "event"],
+                            evaluations=sum(t["score"] is not None for t in ticks))
 
 
 def perturbation_delays(sim: SimulatedEpisode, perturbations: list[int], num_frames: int) -> list[dict]:

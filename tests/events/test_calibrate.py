@@ -64,11 +64,13 @@ def test_simulated_runtime_golden_episode():
         return np.where((frames >= 11) & (anchor < 11), 1.0, 0.0)
 
     sim = simulate_episode(score_fn, num_frames=30, threshold=0.5, chunk_size=10, delay_steps=2)
-    # Anchor 0: frames 2,4,6,8 low -> scheduled inference at 0 + H = 10; anchor 10: frames 12, 14 high
+    # Anchor 0: frames 2..10 low -> scheduled inference at 0 + H = 10; anchor 10: frames 12, 14 high
     # -> trigger at 14, inference from there; 14 + 10 = 24; 24: frames 26, 28; 34 is past the end.
     assert sim.anchors == [0, 10, 14, 24]
     assert sim.triggers == [14]
-    assert sim.evaluations == 4 + 2 + 4 + 2
+    # the runtime's own timing: it also scores at the tick the scheduled inference starts (a + H), the
+    # estimator step coming before the scheduler's in a tick: 5 + 2 + 5 + 2 evaluations
+    assert sim.evaluations == 5 + 2 + 5 + 2
     delays = perturbation_delays(sim, [11], 30)
     assert delays == [{"perturbation_frame": 11, "trigger_delay_frames": 3, "reanchor_delay_frames": 3}]
     # A perturbation nobody reacts to before the next one is a miss.
