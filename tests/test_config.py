@@ -107,3 +107,25 @@ def test_unknown_override_exits_nonzero_naming_the_key():
     result = CliRunner().invoke(app, [*argv, "definitely_not_a_key=1"])
     assert result.exit_code == 2
     assert "definitely_not_a_key" in result.output
+
+
+def _same_as_schema(yaml_doc: dict, schema_doc: dict, prefix: str = "") -> list[str]:
+    same = []
+    for key, value in yaml_doc.items():
+        if key == "defaults" or key not in schema_doc:
+            continue
+        if isinstance(value, dict) and isinstance(schema_doc[key], dict):
+            same += _same_as_schema(value, schema_doc[key], f"{prefix}{key}.")
+        elif value == schema_doc[key]:
+            same.append(f"{prefix}{key}")
+    return same
+
+
+@pytest.mark.parametrize("command", sorted(SCHEMAS))
+def test_a_primary_yaml_holds_only_what_differs_from_its_schema(command):
+    from omegaconf import OmegaConf
+
+    schema = OmegaConf.to_container(OmegaConf.structured(resolve_schema(SCHEMAS[command][1])))
+    doc = OmegaConf.to_container(OmegaConf.load(config.CONF_DIR / f"{command}.yaml"))
+    assert _same_as_schema(doc, schema) == [], f"conf/{command}.yaml repeats its schema's defaults"
+    assert _same_as_schema({"a": 1, "b": {"c": 2, "d": 3}}, {"a": 1, "b": {"c": 2, "d": 4}}) == ["a", "b.c"]

@@ -127,3 +127,16 @@ def test_export_refuses_inconsistent_inputs(run_dir, tmp_path):
         export_bundle(ExportConfig(**{**base, "thresholds": str(tmp_path / "none.json")},
                                    output_dir=str(tmp_path / "y")))
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_export_refuses_a_scheduler_other_than_the_calibrated_one_naming_both_values():
+    from eventvla.export import check_calibrated_with
+
+    doc = {"chunk_size": 50, "delay_steps": 5, "estimator_every_steps": 2, "consecutive": 2}
+    check_calibrated_with(SchedulerConfig(), doc, "thresholds.json")  # the defaults agree
+    with pytest.raises(BundleError, match=r"scheduler.delay_steps: .*delay_steps = 7 .*thresholds.json was "
+                                          r"calibrated with delay_steps = 5"):
+        check_calibrated_with(SchedulerConfig(delay_steps=7), doc, "thresholds.json")
+    with pytest.raises(BundleError, match=r"scheduler.estimator_hz: .*estimator_every_steps = 1 .*= 2"):
+        check_calibrated_with(SchedulerConfig(estimator_hz=30.0), doc, "thresholds.json")
+    check_calibrated_with(SchedulerConfig(delay_steps=7), {"consecutive": 2}, "old.json")  # unrecorded: unchecked
