@@ -48,6 +48,7 @@ def test_post_processing_uses_the_batchs_own_state(tiny_policy):
     assert other.size == 2 and torch.equal(alone, again)
 
 
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")  # constant shape tests inside SigLIP, expected
 def test_vision_encoder_matches_hooked_features_and_traces(tiny_policy):
     p = tiny_policy
     fs = frames(3, seed=4)
