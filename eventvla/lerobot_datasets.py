@@ -58,3 +58,44 @@ def create_lerobot_dataset(repo_id: str, fps: int, features: dict, root: Path | 
     _quiet()
     kwargs.setdefault("video_backend", video_backend())
     return LeRobotDataset.create(repo_id, fps, features=features, root=root, **kwargs)
+
+
+def aggregate_lerobot_datasets(roots: list[Path], root: Path | str, repo_id: str) -> None:
+    """lerobot's ``aggregate_datasets``: the datasets at ``roots`` merged, in that order, into a new dataset
+    at ``root`` (episode, frame and task indices renumbered; data and videos concatenated into the v3
+    files), quietly: its two tqdm bars off, and HF datasets' bars (lerobot's metadata loader turns them
+    back on when it leaves its ``SuppressProgressBars``) kept off while it runs.
+
+    ``meta/stats.json`` is then folded again from the merged episodes' own stats, in episode order, as
+    ``save_episode`` folds them: lerobot 0.6.1 aggregates the sources' ``stats.json`` as they are, so the
+    renumbered columns (``index``, ``episode_index``, ``task_index``) kept each source's own ranges.
+    """
+    import types
+    from unittest import mock
+
+    import datasets.utils.logging
+    import tqdm
+    from lerobot.datasets import aggregate
+
+    _quiet()
+    quiet_tqdm = types.SimpleNamespace(tqdm=functools.partial(tqdm.tqdm, disable=True))
+    with mock.patch.object(aggregate, "tqdm", quiet_tqdm), \
+            mock.patch.object(datasets.utils.logging, "enable_progress_bar", lambda: None):
+        aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=[Path(r) for r in roots],
+                                     aggr_root=Path(root))
+    _refold_stats(Path(root))
+
+
+def _refold_stats(root: Path) -> None:
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import aggregate_stats
+    from lerobot.datasets.io_utils import cast_stats_to_numpy, write_stats
+    from lerobot.utils.utils import unflatten_dict
+
+    rows = [row for path in sorted((root / "meta" / "episodes").rglob("*.parquet"))
+            for row in pq.read_table(path).to_pylist()]
+    stats = None
+    for row in sorted(rows, key=lambda r: r["episode_index"]):
+        episode = cast_stats_to_numpy(unflatten_dict({k: v for k, v in row.items() if k.startswith("stats/")})["stats"])
+        stats = episode if stats is None else aggregate_stats([stats, episode])
+    write_stats(stats, root)
