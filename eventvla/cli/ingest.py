@@ -2,6 +2,8 @@
 
 Usage:
     eventvla import-logs runs/x/logs --output runs/x/dataset topic_map=sim workers=2
+    RANK=0 WORLD_SIZE=2 eventvla import-logs runs/x/logs --output runs/x/dataset   # one rank's share
+    eventvla import-logs aggregate --output runs/x/dataset                          # merge the finished ranks
     eventvla inspect-log rig.mcap --draft-topic-map rig.yaml
 """
 
@@ -20,13 +22,14 @@ def register(app: typer.Typer) -> None:
     @app.command("import-logs")
     def import_logs(
         paths: Annotated[list[str] | None, typer.Argument(
-            help="Log files (.mcap, .bag), rosbag2 folders, or folders searched for logs; then Hydra "
-                 "overrides key=value (e.g. topic_map=sim condition=static use_videos=false).",
+            help="Log files (.mcap, .bag), rosbag2 folders, or folders searched for logs (or the word "
+                 "'aggregate': merge the finished ranks of --output); then Hydra overrides key=value "
+                 "(e.g. topic_map=sim condition=static use_videos=false).",
             show_default=False)] = None,
         output: Annotated[str | None, typer.Option("--output", "-o", help="Dataset root to create.")] = None,
         dry_run: Annotated[bool, typer.Option("--dry-run", help="Validate and report; write nothing.")] = False,
         skip_bad: Annotated[bool, typer.Option("--skip-bad", help="Skip bad logs/episodes (exit code 4).")] = False,
-        workers: Annotated[int | None, typer.Option("--workers", help="Decoding processes.")] = None,
+        workers: Annotated[int | None, typer.Option("--workers", help="Processes decoding and writing.")] = None,
         print_config: PrintConfig = False,
     ) -> None:
         """Import ROS 2 MCAP files, ROS 1 bags and rosbag2 folders into a LeRobot v3 dataset.
@@ -34,14 +37,16 @@ def register(app: typer.Typer) -> None:
         Every stream is resampled onto one fixed-fps grid (sample-and-hold with a max age per
         stream); writes meta/eventvla_episodes.jsonl and import_summary.json. Exit codes: 0 clean,
         1 bad input, 2 usage/config error, 3 recovered with loss (damaged MCAP), 4 bad episodes
-        skipped (--skip-bad).
+        skipped (--skip-bad). With RANK/WORLD_SIZE (torchrun, Slurm arrays) each rank imports its share
+        into OUTPUT/.ranks/; `eventvla import-logs aggregate --output OUTPUT` then merges them.
         """
         from eventvla.ingest.config import ImportConfig
 
         logs = [p for p in paths or [] if "=" not in p]
         overrides = [p for p in paths or [] if "=" in p]
-        extra = as_overrides(inputs=logs or None, output_dir=output, dry_run=True if dry_run else None,
-                             skip_bad=True if skip_bad else None, workers=workers)
+        aggregate = logs[:1] == ["aggregate"]  # a folder of that name: ./aggregate
+        extra = as_overrides(inputs=(logs[1:] if aggregate else logs) or None, output_dir=output, aggregate=True if aggregate else None,
+                             dry_run=True if dry_run else None, skip_bad=True if skip_bad else None, workers=workers)
         execute("import_logs", ImportConfig, _run, overrides, print_config, extra=extra)
 
     @app.command("inspect-log")
@@ -72,9 +77,10 @@ def _run(cfg) -> None:
     import json
 
     from eventvla.ingest.errors import EXIT_REASONS
-    from eventvla.ingest.importer import import_logs
+    from eventvla.ingest.importer import import_logs, rank_and_world
 
     report = import_logs(cfg)
+    rank, world = (0, 1) if cfg.aggregate else rank_and_world(cfg)
     if report.zero_stamps:
         typer.secho(f"warning: {sum(report.zero_stamps.values())} message(s) had a zero header stamp and took their "
                     f"log time instead (per stream: {report.zero_stamps}); see zero_stamps_fallback in "
@@ -82,7 +88,9 @@ def _run(cfg) -> None:
     verb = "would import" if report.dry_run else "imported"
     typer.echo(f"{verb} {report.episodes} episode(s), {report.frames} frames "
                f"({report.frames_dropped} dropped) from {report.logs} log(s)"
-               + ("" if report.dry_run else f" into {report.output_dir}"))
+               + ("" if report.dry_run else f" into {report.output_dir}")
+               + (f" (rank {rank} of {world}; when every rank is done: eventvla import-logs aggregate "
+                  f"--output {cfg.output_dir})" if world > 1 else ""))
     # the result lines come last: what was lost, what was skipped, and what the exit code means
     for loss in report.losses:
         typer.secho(f"recovered with loss: {loss['source']}: {json.dumps({k: v for k, v in loss.items() if k != 'source'})}",

@@ -157,10 +157,19 @@ class ImportConfig:
         min_frames: An episode (or a piece of a split one) with fewer frames kept is rejected
             (pieces: dropped and counted).
         use_videos: Store cameras as videos (AV1); false stores PNG images in the Parquet files.
-        workers: Processes decoding and resampling logs in parallel (1: in this process).
+        workers: Processes that decode and write logs in parallel, each a contiguous share of the logs
+            into a sub-dataset of its own, merged in input order (1: everything in this process). The
+            dataset is the same for any number of workers.
         skip_bad: Skip bad logs or episodes (listed in the summary, exit code 4) instead of failing.
         dry_run: Decode and validate everything, report, write nothing.
-        overwrite: Replace an existing ``output_dir``.
+        overwrite: Replace an existing ``output_dir`` (with ranks: redo a finished rank; aggregate over a
+            finished dataset).
+        rank: This process's rank of a sharded import; -1 reads ``RANK`` / ``LOCAL_RANK`` (default 0).
+        world_size: Ranks of a sharded import; -1 reads ``WORLD_SIZE`` / ``LOCAL_WORLD_SIZE`` (default 1).
+            Above 1, rank r imports its contiguous share of the logs into
+            ``<output_dir>/.ranks/rank-<r:05d>``; ``aggregate`` then merges them into ``output_dir``.
+        aggregate: Merge the finished ranks of ``<output_dir>/.ranks`` into the dataset ``output_dir``
+            (no inputs needed; the ranks' own config is recorded).
     """
 
     inputs: list[str] = field(default_factory=list)
@@ -178,3 +187,6 @@ class ImportConfig:
     skip_bad: bool = False
     dry_run: bool = False
     overwrite: bool = False
+    rank: int = -1
+    world_size: int = -1
+    aggregate: bool = False

@@ -1,106 +1,122 @@
 """``eventvla import-logs``: teleop logs -> a LeRobot v3 dataset plus the eventvla sidecar.
 
-Logs are decoded and resampled in worker processes (one log per task, results in input order); the
-parent writes frames into LeRobot sequentially. Everything is written into a temporary sibling of
+Logs are decoded and written by :mod:`eventvla.ingest.writer` (in this process, or in parts by
+``workers`` processes merged in input order). Everything is written into a temporary sibling of
 ``output_dir`` that is renamed into place only when complete, so an interrupted import leaves no
 dataset behind and a rerun starts clean (stale temporary folders of dead runs are removed).
+
+At scale the import shards by rank (``RANK`` / ``WORLD_SIZE`` as torchrun and Slurm arrays set them,
+like ``eventvla build-events``): rank r imports its contiguous share of the logs into
+``<output_dir>/.ranks/rank-<r:05d>`` (renamed into place when complete, with a ``_SUCCESS`` marker and
+``rank.json``; a finished rank is skipped on rerun), and one ``aggregate`` step merges the finished
+ranks into ``output_dir``: the dataset a single process would have written.
 
 Usage:
     report = import_logs(ImportConfig(inputs=["runs/x/logs"], output_dir="runs/x/dataset"))
     report.exit_code   # 0 clean, 3 recovered with loss, 4 bad episodes skipped
+    # on each of N machines: RANK=r WORLD_SIZE=N, then once:
+    import_logs(ImportConfig(output_dir="runs/x/dataset", aggregate=True))
 """
 
 from __future__ import annotations
 
-import dataclasses
-import itertools
+import contextlib
+import json
 import os
 import re
 import shutil
-from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from eventvla.episodes import CONDITION_COLUMN, CONDITIONS, TASK_COLUMN, EpisodeInfo, write_episode_infos
 from eventvla.errors import InputError, OutputExistsError, UsageError
 from eventvla.ingest.config import ON_GAP, ON_MISSING, STATE_AT, ImportConfig
-from eventvla.ingest.decode import Episode, LogResult, decode_log
-from eventvla.ingest.errors import (
-    EXIT_OK,
-    EXIT_RECOVERED_WITH_LOSS,
-    EXIT_SKIPPED,
-    LogError,
-)
 from eventvla.ingest.readers import find_logs
+from eventvla.ingest.writer import (
+    ImportReport,
+    Part,
+    account,
+    add_episode,
+    build_dataset,
+    decoded,
+    features,
+    merge_parts,
+    split_logs,
+)
+from eventvla.io import DONE_MARKER, is_done, temp_sibling
+
+__all__ = ["ImportReport", "add_episode", "features", "import_logs", "rank_and_world"]
 
 SUMMARY_FILE = "import_summary.json"
 CONFIG_FILE = "import_config.yaml"
-
-
-@dataclass
-class ImportReport:
-    """What an import did (also written as ``import_summary.json``)."""
-
-    output_dir: str
-    logs: int = 0
-    episodes: int = 0
-    frames: int = 0
-    frames_dropped: int = 0
-    zero_stamps: dict[str, int] = field(default_factory=dict)  # stream -> messages that took their log time
-    skipped: list[dict] = field(default_factory=list)
-    losses: list[dict] = field(default_factory=list)
-    episode_summaries: list[dict] = field(default_factory=list)
-    dry_run: bool = False
-
-    @property
-    def exit_code(self) -> int:
-        if self.skipped:
-            return EXIT_SKIPPED
-        return EXIT_RECOVERED_WITH_LOSS if self.losses else EXIT_OK
-
-    def to_dict(self) -> dict[str, Any]:
-        return {**dataclasses.asdict(self), "exit_code": self.exit_code}
-
-
-def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
-    """The LeRobot feature spec of the dataset (data/README.md section 2)."""
-    tm = cfg.topic_map
-    out: dict[str, dict] = {}
-    for cam, spec in tm.cameras.items():
-        h, w = spec.image_size or tm.image_size
-        out[f"observation.images.{cam}"] = {"dtype": "video" if cfg.use_videos else "image",
-                                            "shape": (h, w, 3), "names": ["height", "width", "channels"]}
-    out["observation.state"] = {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]}
-    out["action"] = {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]}
-    for stream in [*tm.cameras, "state", "action"]:
-        out[f"stamp.{stream}"] = {"dtype": "float64", "shape": (1,), "names": None}
-    for event in tm.events:
-        out[f"event.{event}"] = {"dtype": "int8", "shape": (1,), "names": None}
-    # The episode's own metadata, on every frame, so that lerobot's dataset tools (which keep data
-    # columns but not extra files) keep it: the sidecar is rebuilt from these (eventvla.episodes).
-    out[CONDITION_COLUMN] = {"dtype": "int8", "shape": (1,), "names": None}  # index into CONDITIONS
-    out[TASK_COLUMN] = {"dtype": "string", "shape": (1,), "names": None}
-    if cfg.on_gap == "keep":
-        out["valid"] = {"dtype": "int8", "shape": (1,), "names": None}
-    return out
+RANKS_DIR = ".ranks"
+RANK_FILE = "rank.json"
+#: Fields that change only where and how the work runs, not what is written.
+_RUNTIME_FIELDS = ("workers", "rank", "world_size", "aggregate", "overwrite", "dry_run")
 
 
 def import_logs(cfg: ImportConfig) -> ImportReport:
-    """Imports every log of ``cfg.inputs`` into the LeRobot dataset ``cfg.output_dir``.
+    """Imports every log of ``cfg.inputs`` into the LeRobot dataset ``cfg.output_dir`` (with ranks: this
+    rank's share into its rank folder; with ``aggregate``: the finished ranks into ``output_dir``).
 
     Returns:
         The report; ``report.exit_code`` is 0, 3 (recovered with loss) or 4 (episodes skipped).
 
     Raises:
-        LogError, InputError: a bad log without ``skip_bad`` (exit code 1).
+        LogError, InputError: a bad log without ``skip_bad``, or a rank missing at aggregation (exit code 1).
         UsageError, OutputExistsError: a bad option or an existing output (exit code 2).
         Nothing is left in the output folder.
     """
+    _check_options(cfg)
+    if cfg.aggregate:
+        return aggregate_ranks(cfg)
+    if not cfg.inputs:
+        raise UsageError("no input logs: give PATH... (files or folders)")
+    rank, world = rank_and_world(cfg)
+    out = Path(cfg.output_dir)
+    if world > 1:
+        if is_done(out) and not cfg.overwrite and not cfg.dry_run:
+            raise OutputExistsError(f"{out} already holds a finished dataset (pass overwrite=true to replace it)")
+        return _import_rank(cfg, find_logs(cfg.inputs), rank, world)
+    _remove_stale_tmp(out)
+    if out.exists() and not cfg.overwrite and not cfg.dry_run:
+        raise OutputExistsError(f"{out} already exists (pass overwrite=true to replace it)")
+    logs = find_logs(cfg.inputs)  # LogError (an InputError) names a missing or unreadable input
+    if cfg.dry_run:
+        return _dry_run(out, logs, cfg)
+    from eventvla.config import to_dict, to_yaml
+    from eventvla.io import atomic_dir
+
+    with atomic_dir(out, overwrite=cfg.overwrite) as tmp, _progress(len(logs)) as bar, _scratch(out) as scratch:
+        tmp.rmdir()  # LeRobot creates its root itself; the name stays reserved for atomic_dir's rename
+        part = build_dataset(tmp, logs, cfg, scratch, on_log=bar.update)
+        _require_episodes(part, len(logs))
+        part.report.output_dir = str(out)
+        _finish(tmp, part, to_dict(cfg), to_yaml(cfg))
+    return part.report
+
+
+def rank_and_world(cfg: ImportConfig) -> tuple[int, int]:
+    """(rank, world_size) from the config or the torchrun / Slurm-launcher environment
+    (``RANK``/``WORLD_SIZE``, else ``LOCAL_RANK``/``LOCAL_WORLD_SIZE``), as ``eventvla build-events``.
+
+    Raises:
+        UsageError: the rank is outside the world size.
+    """
+    env = os.environ
+    world = cfg.world_size if cfg.world_size > 0 else int(env.get("WORLD_SIZE", env.get("LOCAL_WORLD_SIZE", 1)))
+    rank = cfg.rank if cfg.rank >= 0 else int(env.get("RANK", env.get("LOCAL_RANK", 0)))
+    if not 0 <= rank < world:
+        raise UsageError(f"rank {rank} outside world_size {world} (from rank=/world_size= or RANK/WORLD_SIZE)")
+    return rank, world
+
+
+def rank_dir(output_dir: Path | str, rank: int) -> Path:
+    """Where rank ``rank`` of a sharded import writes: ``<output_dir>/.ranks/rank-<rank:05d>``."""
+    return Path(output_dir) / RANKS_DIR / f"rank-{rank:05d}"
+
+
+def _check_options(cfg: ImportConfig) -> None:
     if cfg.on_missing not in ON_MISSING:
         raise UsageError(f"on_missing={cfg.on_missing!r}, expected one of {ON_MISSING}")
     if cfg.on_gap not in ON_GAP:
@@ -111,133 +127,166 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
             raise UsageError(f"{name}={list(size)}, expected [height, width] (two positive ints)")
     if cfg.topic_map.state_at not in STATE_AT:
         raise UsageError(f"topic_map.state_at={cfg.topic_map.state_at!r}, expected one of {STATE_AT}")
-    if not cfg.inputs:
-        raise UsageError("no input logs: give PATH... (files or folders)")
-    out = Path(cfg.output_dir)
-    _remove_stale_tmp(out)
-    if out.exists() and not cfg.overwrite and not cfg.dry_run:
-        raise OutputExistsError(f"{out} already exists (pass overwrite=true to replace it)")
-    logs = find_logs(cfg.inputs)  # LogError (an InputError) names a missing or unreadable input
-    report = ImportReport(str(out), logs=len(logs), dry_run=cfg.dry_run)
-    if cfg.dry_run:
-        for result in _decoded(logs, cfg):
-            _account(report, result, first_index=report.episodes)
-        return report
-    from eventvla.io import atomic_dir
+    if cfg.workers < 1:
+        raise UsageError(f"workers={cfg.workers}, expected 1 or more")
 
-    with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
-        _write(tmp, logs, cfg, report)
+
+def _dry_run(out: Path, logs: list[Path], cfg: ImportConfig) -> ImportReport:
+    report = ImportReport(str(out), logs=len(logs), dry_run=True)
+    with _progress(len(logs)) as bar:
+        for result in decoded(logs, cfg):
+            account(report, result, first_index=report.episodes)
+            bar.update()
     return report
 
 
-def _write(tmp: Path, logs: list[Path], cfg: ImportConfig, report: ImportReport) -> None:
-    from eventvla.config import save_resolved, to_dict
-    from eventvla.io import atomic_write_json, mark_done
-    from eventvla.lerobot_datasets import create_lerobot_dataset
+def _require_episodes(part: Part, n_logs: int) -> None:
+    if not part.report.episodes:
+        raise InputError(f"no episode imported from {n_logs} log(s); skipped: "
+                         + "; ".join(f"{s['source']}: {s['reason']}" for s in part.report.skipped))
+
+
+def _finish(root: Path, part: Part, config: dict[str, Any], config_yaml: str, **summary_extra: Any) -> None:
+    """The eventvla files beside LeRobot's: sidecar, resolved config, summary, and ``_SUCCESS`` last."""
+    from eventvla.episodes import write_episode_infos
+    from eventvla.io import atomic_write_json, atomic_write_text, mark_done
     from eventvla.provenance import git_commit, versions
 
-    tmp.rmdir()  # LeRobot creates its root itself; the name stays reserved for atomic_dir's rename
-    dataset, infos = None, []
-    for result in _decoded(logs, cfg):
-        for ep in _account(report, result, first_index=len(infos)):
-            if dataset is None:
-                dataset = create_lerobot_dataset(cfg.repo_id, cfg.topic_map.fps, features(cfg, result.names),
-                                                 root=tmp, robot_type=cfg.topic_map.robot_type,
-                                                 use_videos=cfg.use_videos)
-            add_episode(dataset, ep)
-            infos.append(_info(len(infos), ep))
-    if dataset is None:
-        raise InputError(f"no episode imported from {len(logs)} log(s); skipped: "
-                        + "; ".join(f"{s['source']}: {s['reason']}" for s in report.skipped))
-    dataset.finalize()
-    images = tmp / "images"
-    if images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
-        # LeRobot's emptied staging folders of the frames it encoded to video or embedded in Parquet
-        shutil.rmtree(images)
-    write_episode_infos(tmp, infos)
-    save_resolved(cfg, tmp, CONFIG_FILE)
-    summary = {**report.to_dict(), "config": to_dict(cfg), "versions": versions(), "git": git_commit()}
-    atomic_write_json(tmp / SUMMARY_FILE, summary)
-    mark_done(tmp, {"episodes": report.episodes, "frames": report.frames, "exit_code": report.exit_code})
+    report = part.report
+    write_episode_infos(root, part.infos)
+    atomic_write_text(root / CONFIG_FILE, config_yaml)
+    summary = {**report.to_dict(), "config": config, "versions": versions(), "git": git_commit(), **summary_extra}
+    atomic_write_json(root / SUMMARY_FILE, summary)
+    mark_done(root, {"episodes": report.episodes, "frames": report.frames, "exit_code": report.exit_code})
 
 
-def _decoded(logs: list[Path], cfg: ImportConfig) -> Iterator[LogResult]:
-    """Decoded logs in input order, from ``cfg.workers`` processes; bad logs end the import unless skip_bad."""
+@contextlib.contextmanager
+def _progress(total: int) -> Iterator[Any]:
     from tqdm import tqdm
 
-    bar = tqdm(total=len(logs), desc="import-logs", unit="log", disable=None)
+    bar = tqdm(total=total, desc="import-logs", unit="log", disable=None)
     try:
-        yield from _results(logs, cfg, bar)
+        yield bar
     finally:
         bar.close()
 
 
-def _results(logs: list[Path], cfg: ImportConfig, bar) -> Iterator[LogResult]:
-    if cfg.workers <= 1 or len(logs) == 1:
-        for p in logs:
-            r = _decode_one(p, cfg)
-            bar.update()
-            yield r
-        return
-    import multiprocessing as mp
-
-    # spawn: the parent holds torch/lerobot threads, which fork does not carry safely.
-    workers = min(cfg.workers, len(logs))
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-        # A bounded window of logs in flight: decoded episodes wait in memory only until written.
-        pending: deque = deque()
-        todo = iter(logs)
-        for p in itertools.islice(todo, 2 * workers):
-            pending.append(pool.submit(_decode_one, p, cfg))
-        while pending:
-            r = pending.popleft().result()
-            for p in itertools.islice(todo, 1):
-                pending.append(pool.submit(_decode_one, p, cfg))
-            bar.update()
-            yield r
-
-
-def _decode_one(path: Path, cfg: ImportConfig) -> LogResult:
+@contextlib.contextmanager
+def _scratch(beside: Path) -> Iterator[Path]:
+    """A temporary sibling of ``beside`` for the workers' sub-datasets, removed afterwards (a killed run's
+    is removed as stale by the next import, like its output's)."""
+    path = temp_sibling(beside)
     try:
-        return decode_log(path, cfg)
-    except LogError as err:
-        if not cfg.skip_bad:
-            raise
-        return LogResult(str(path), skipped=[{"source": str(path), "episode": err.episode, "reason": err.problem}])
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
 
 
-def _account(report: ImportReport, result: LogResult, first_index: int) -> list[Episode]:
-    report.skipped.extend(result.skipped)
-    if result.loss:
-        report.losses.append({"source": result.path, **result.loss})
-    for k, ep in enumerate(result.episodes):
-        report.episodes += 1
-        report.frames += ep.num_frames
-        report.frames_dropped += ep.summary["frames_dropped"]
-        if ep.summary["piece"] == 0:  # counted over the log episode, repeated in each piece
-            for stream, n in ep.summary["zero_stamps_fallback"].items():
-                report.zero_stamps[stream] = report.zero_stamps.get(stream, 0) + n
-        report.episode_summaries.append({"episode_index": first_index + k, "source": ep.source,
-                                         "condition": ep.condition, "task": ep.task, **ep.summary})
-    return result.episodes
+# ---------------------------------------------------------------------------- ranks
+def _fingerprint(cfg: ImportConfig, logs: list[Path], world: int) -> dict[str, Any]:
+    """What every rank of one import must share: the config (less where the work runs), the full log
+    list with sizes (the share of each rank is cut from it) and the world size."""
+    from eventvla.config import to_dict
+
+    conf = {k: v for k, v in to_dict(cfg).items() if k not in _RUNTIME_FIELDS}
+    return {"config": conf, "logs": [[str(p), _log_size(p)] for p in logs], "world_size": world}
 
 
-def add_episode(dataset, ep: Episode) -> None:
-    """Writes one decoded episode into a LeRobot dataset created with :func:`features`: its frames plus
-    the per-frame episode columns (condition, task), with the instruction as LeRobot's ``task``."""
-    keys = list(ep.frames)
-    episode_columns = {CONDITION_COLUMN: np.array([CONDITIONS.index(ep.condition)], np.int8), TASK_COLUMN: ep.task}
-    for t in range(ep.num_frames):
-        dataset.add_frame({**{k: ep.frames[k][t] for k in keys}, **episode_columns, "task": ep.instruction})
-    dataset.save_episode()
+def _log_size(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.is_dir() else path.stat().st_size
 
 
-def _info(index: int, ep: Episode) -> EpisodeInfo:
-    frames = sorted(ep.events.get("perturbation", []))
-    return EpisodeInfo(episode_index=index, task=ep.task, instruction=ep.instruction, condition=ep.condition,
-                       num_frames=ep.num_frames, perturbation_frames=tuple(f for f, _ in frames),
-                       perturbation_kinds=tuple(k for _, k in frames), source=ep.source,
-                       summary={**ep.summary, "events": {k: v for k, v in ep.events.items()}})
+def _import_rank(cfg: ImportConfig, logs: list[Path], rank: int, world: int) -> ImportReport:
+    """Rank ``rank`` of ``world``: its share of ``logs`` into :func:`rank_dir`, skipped when complete."""
+    from eventvla.config import to_dict, to_yaml
+    from eventvla.io import atomic_dir, atomic_write_json, atomic_write_text, mark_done
+
+    share = split_logs(logs, world)[rank]
+    target = rank_dir(cfg.output_dir, rank)
+    if cfg.dry_run:
+        return _dry_run(target, share, cfg)
+    fingerprint = _fingerprint(cfg, logs, world)
+    if is_done(target) and not cfg.overwrite:
+        marker = json.loads((target / RANK_FILE).read_text())
+        if marker["fingerprint"] != fingerprint:
+            raise OutputExistsError(f"{target / RANK_FILE}: this rank was written by an import with other "
+                                    f"{_differences(marker['fingerprint'], fingerprint)}; use the same inputs and "
+                                    "options, a new output_dir, or overwrite=true")
+        return Part.from_dict(target, marker["part"]).report  # already complete: nothing to do
+    for stale in target.parent.glob(f".{target.name}.tmp-*"):  # a killed run of this rank (only it writes here)
+        shutil.rmtree(stale, ignore_errors=True)
+    with atomic_dir(target, overwrite=True) as tmp, _progress(len(share)) as bar, _scratch(target) as scratch:
+        tmp.rmdir()
+        part = build_dataset(tmp, share, cfg, scratch, on_log=bar.update)
+        tmp.mkdir(exist_ok=True)  # a rank whose logs were all skipped still finishes (no dataset)
+        part.report.output_dir = str(target)
+        atomic_write_text(tmp / CONFIG_FILE, to_yaml(cfg))
+        atomic_write_json(tmp / RANK_FILE, {"rank": rank, "world_size": world, "fingerprint": fingerprint,
+                                            "config": to_dict(cfg), "logs": [str(p) for p in share],
+                                            "part": part.to_dict()})
+        mark_done(tmp, {"rank": rank, "world_size": world, "episodes": part.report.episodes})
+    return part.report
+
+
+def _differences(old: dict[str, Any], new: dict[str, Any]) -> str:
+    diff = [f"config.{k}" for k in sorted(set(old["config"]) | set(new["config"]))
+            if old["config"].get(k) != new["config"].get(k)]
+    if old["logs"] != new["logs"]:
+        diff.append(f"logs ({len(old['logs'])} before, {len(new['logs'])} now, or other files or sizes)")
+    if old["world_size"] != new["world_size"]:
+        diff.append(f"world_size ({old['world_size']} before, {new['world_size']} now)")
+    return ", ".join(diff) or "settings"
+
+
+def aggregate_ranks(cfg: ImportConfig) -> ImportReport:
+    """Merges the finished ranks of ``<output_dir>/.ranks`` into the dataset ``output_dir``, in rank order
+    (the dataset, sidecar and summary of a single-process import of the same logs); the rank folders
+    are removed with the old contents of ``output_dir`` once the merged dataset is in place.
+
+    Raises:
+        InputError: no finished rank, a rank missing or unfinished (named), or ranks of different
+            imports (world size, options or logs).
+        OutputExistsError: ``output_dir`` already holds a finished dataset and not ``overwrite``.
+    """
+    from eventvla.io import atomic_dir
+
+    out = Path(cfg.output_dir)
+    ranks = out / RANKS_DIR
+    markers = {}
+    for d in sorted(ranks.glob("rank-*")) if ranks.is_dir() else []:
+        if re.fullmatch(r"rank-\d{5}", d.name) and is_done(d):
+            markers[int(d.name[5:])] = json.loads((d / RANK_FILE).read_text())
+    _, world = rank_and_world(cfg)
+    worlds = {m["world_size"] for m in markers.values()} | ({world} if world > 1 else set())
+    if not worlds:
+        raise InputError(f"{ranks}: no finished rank to aggregate (expected rank-00000 ... each with {DONE_MARKER}, "
+                         "written by `eventvla import-logs` under RANK/WORLD_SIZE with this output)")
+    if len(worlds) > 1:
+        raise InputError(f"{ranks}: ranks of different world sizes {sorted(worlds)} "
+                         f"({ {r: m['world_size'] for r, m in markers.items()} }); rerun them with one world size")
+    world = worlds.pop()
+    missing = [r for r in range(world) if r not in markers]
+    if missing:
+        raise InputError(f"{ranks}: rank(s) {missing} of world_size {world} not finished (no "
+                         f"{rank_dir(out, missing[0]) / DONE_MARKER}); run them (RANK={missing[0]} WORLD_SIZE={world}, "
+                         "same inputs and output) before aggregating")
+    for r in range(1, world):
+        if markers[r]["fingerprint"] != markers[0]["fingerprint"]:
+            raise InputError(f"{rank_dir(out, r) / RANK_FILE}: rank {r} imported with other "
+                             f"{_differences(markers[0]['fingerprint'], markers[r]['fingerprint'])} than rank 0")
+    if is_done(out) and not cfg.overwrite:
+        raise OutputExistsError(f"{out} already holds a finished dataset (pass overwrite=true to replace it)")
+    parts = [Part.from_dict(rank_dir(out, r), markers[r]["part"]) for r in range(world)]
+    n_logs = len(markers[0]["fingerprint"]["logs"])
+    _remove_stale_tmp(out)
+    with atomic_dir(out, overwrite=True) as tmp:
+        tmp.rmdir()
+        merged = merge_parts(tmp, parts, markers[0]["config"]["repo_id"])
+        _require_episodes(merged, n_logs)
+        merged.report.output_dir = str(out)
+        config_yaml = (rank_dir(out, 0) / CONFIG_FILE).read_text()
+        _finish(tmp, merged, markers[0]["config"], config_yaml, ranks=world)
+    return merged.report
 
 
 def _remove_stale_tmp(out: Path) -> None:
