@@ -15,6 +15,7 @@ ON_MISSING = ("drop", "reject")
 #: What to do with a gap (missing frames between kept ones, see resample.py): split the episode there,
 #: reject the episode, or keep the frames (held samples) flagged 0 in the ``valid`` column.
 ON_GAP = ("split", "reject", "keep")
+START_METHODS = ("auto", "fork", "forkserver", "spawn")
 STATE_AT = ("camera", "grid")
 
 
@@ -160,6 +161,9 @@ class ImportConfig:
         workers: Processes that decode and write logs in parallel, each a contiguous share of the logs
             into a sub-dataset of its own, merged in input order (1: everything in this process). The
             dataset is the same for any number of workers.
+        start_method: How worker processes start: ``auto`` (``fork`` on Linux, as PyTorch's DataLoader,
+            else ``spawn``), ``fork``, ``forkserver`` or ``spawn`` (choose ``spawn`` when calling the
+            importer from a process whose own threads are busy, where a fork may copy a held lock).
         skip_bad: Skip bad logs or episodes (listed in the summary, exit code 4) instead of failing.
         dry_run: Decode and validate everything, report, write nothing.
         overwrite: Replace an existing ``output_dir`` (with ranks: redo a finished rank; aggregate over a
@@ -184,6 +188,7 @@ class ImportConfig:
     min_frames: int = 2
     use_videos: bool = True
     workers: int = 2
+    start_method: str = "auto"
     skip_bad: bool = False
     dry_run: bool = False
     overwrite: bool = False

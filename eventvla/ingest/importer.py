@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from eventvla.errors import InputError, OutputExistsError, UsageError
-from eventvla.ingest.config import ON_GAP, ON_MISSING, STATE_AT, ImportConfig
+from eventvla.ingest.config import ON_GAP, ON_MISSING, START_METHODS, STATE_AT, ImportConfig
 from eventvla.ingest.readers import find_logs
 from eventvla.ingest.writer import (
     ImportReport,
@@ -52,7 +52,7 @@ CONFIG_FILE = "import_config.yaml"
 RANKS_DIR = ".ranks"
 RANK_FILE = "rank.json"
 #: Fields that change only where and how the work runs, not what is written.
-_RUNTIME_FIELDS = ("workers", "rank", "world_size", "aggregate", "overwrite", "dry_run")
+_RUNTIME_FIELDS = ("workers", "start_method", "rank", "world_size", "aggregate", "overwrite", "dry_run")
 
 
 def import_logs(cfg: ImportConfig) -> ImportReport:
@@ -129,6 +129,8 @@ def _check_options(cfg: ImportConfig) -> None:
         raise UsageError(f"topic_map.state_at={cfg.topic_map.state_at!r}, expected one of {STATE_AT}")
     if cfg.workers < 1:
         raise UsageError(f"workers={cfg.workers}, expected 1 or more")
+    if cfg.start_method not in START_METHODS:
+        raise UsageError(f"start_method={cfg.start_method!r}, expected one of {START_METHODS}")
 
 
 def _dry_run(out: Path, logs: list[Path], cfg: ImportConfig) -> ImportReport:

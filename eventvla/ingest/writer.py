@@ -263,8 +263,7 @@ def _write_parts(scratch: Path, shares: list[list[Path]], cfg: ImportConfig, on_
     so the first failure reported is the first a one-worker import would meet."""
     import multiprocessing as mp
 
-    # spawn: the parent holds torch/lerobot threads, which fork does not carry safely.
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context(_start_method(cfg.start_method))
     done = ctx.Queue()
     scratch.mkdir(parents=True, exist_ok=True)
     with ProcessPoolExecutor(len(shares), mp_context=ctx, initializer=_set_progress, initargs=(done,)) as pool:
@@ -283,6 +282,19 @@ def _write_parts(scratch: Path, shares: list[list[Path]], cfg: ImportConfig, on_
                 parts.append(part)
     _count_done(done, on_log, timeout_s=0)
     return parts
+
+
+def _start_method(name: str) -> str:
+    """``auto``: ``fork`` on Linux, ``spawn`` elsewhere. A spawned worker imports lerobot's dataset code
+    afresh (about 6 s of CPU: torch, torchvision, transformers), the sequential cost that kept 2 workers
+    below 1 worker on 2 cores; a forked one starts with the parent's imports in a few ms. The workers
+    are forked before this import creates any dataset, encoder or thread of its own (the fork that
+    PyTorch's DataLoader makes on Linux, after the same imports)."""
+    import sys
+
+    if name == "auto":
+        return "fork" if sys.platform.startswith("linux") else "spawn"
+    return name
 
 
 def _count_done(q, on_log, timeout_s: float) -> None:
@@ -307,6 +319,7 @@ def decoded(logs: list[Path], cfg: ImportConfig) -> Iterator[LogResult]:
     import multiprocessing as mp
 
     workers = min(cfg.workers, len(logs))
+    # spawn: the parent may hold threads of its own here (decode-only workers need not be fast to start).
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         # A bounded window of logs in flight: decoded episodes wait in memory only until accounted.
         pending: deque = deque()

@@ -20,7 +20,7 @@ from eventvla.ingest.writer import split_logs
 #: estimate a one-process import makes over the shifted range (a bookkeeping column; nothing normalizes it).
 INDEX_QUANTILE_ATOL = 0.05
 #: import_summary.json keys (and config keys) that say where the work ran, not what was written.
-RUNTIME = ("workers", "rank", "world_size", "aggregate", "overwrite", "dry_run")
+RUNTIME = ("workers", "start_method", "rank", "world_size", "aggregate", "overwrite", "dry_run")
 
 
 @pytest.fixture
