@@ -66,6 +66,10 @@ def aggregate_lerobot_datasets(roots: list[Path], root: Path | str, repo_id: str
     files), quietly: its two tqdm bars off, and HF datasets' bars (lerobot's metadata loader turns them
     back on when it leaves its ``SuppressProgressBars``) kept off while it runs.
 
+    Where frames are images in Parquet (``use_videos=false``) the data files are merged as Arrow tables
+    (:func:`_aggregate_image_data`): lerobot re-embeds every PNG through an HF ``datasets`` map
+    (10 of the 12.7 s of merging two 6-episode halves at 128 px), for the same bytes.
+
     ``meta/stats.json`` is then folded again from the merged episodes' own stats, in episode order, as
     ``save_episode`` folds them: lerobot 0.6.1 aggregates the sources' ``stats.json`` as they are, so the
     renumbered columns (``index``, ``episode_index``, ``task_index``) kept each source's own ranges.
@@ -80,10 +84,53 @@ def aggregate_lerobot_datasets(roots: list[Path], root: Path | str, repo_id: str
     _quiet()
     quiet_tqdm = types.SimpleNamespace(tqdm=functools.partial(tqdm.tqdm, disable=True))
     with mock.patch.object(aggregate, "tqdm", quiet_tqdm), \
-            mock.patch.object(datasets.utils.logging, "enable_progress_bar", lambda: None):
+            mock.patch.object(datasets.utils.logging, "enable_progress_bar", lambda: None), \
+            mock.patch.object(aggregate, "aggregate_data", functools.partial(_aggregate_image_data, aggregate.aggregate_data)):
         aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=[Path(r) for r in roots],
                                      aggr_root=Path(root))
     _refold_stats(Path(root))
+
+
+def _aggregate_image_data(lerobot_aggregate_data, src_meta, dst_meta, data_idx, data_files_size_in_mb, chunk_size,
+                          concatenate_data: bool = True):
+    """lerobot's ``aggregate_data`` (same indices, file rotation and ``src_to_dst`` map) for datasets with
+    image columns, on Arrow tables: the image structs (PNG bytes) are copied, not decoded and re-embedded."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.io_utils import get_parquet_file_size_in_mb, write_table_one_row_group_per_episode
+    from lerobot.datasets.utils import DEFAULT_DATA_PATH, update_chunk_file_indices
+
+    if not dst_meta.image_keys:
+        return lerobot_aggregate_data(src_meta, dst_meta, data_idx, data_files_size_in_mb, chunk_size, concatenate_data)
+    sources = sorted(set(zip(src_meta.episodes["data/chunk_index"], src_meta.episodes["data/file_index"], strict=True)))
+    task_map = np.array([dst_meta.tasks.loc[name, "task_index"] for name in src_meta.tasks.index], np.int64)
+    src_to_dst = {}
+    for chunk, file in sources:
+        src_path = src_meta.root / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=file)
+        table = pq.read_table(src_path)
+        for column, new in (("episode_index", pa.compute.add(table["episode_index"], dst_meta.info.total_episodes)),
+                            ("index", pa.compute.add(table["index"], dst_meta.info.total_frames)),
+                            ("task_index", task_map[table["task_index"].to_numpy()])):
+            i = table.schema.get_field_index(column)
+            table = table.set_column(i, table.schema.field(i), pa.array(new, type=table.schema.field(i).type)
+                                     if not isinstance(new, pa.ChunkedArray) else new.cast(table.schema.field(i).type))
+        dst_path = dst_meta.root / DEFAULT_DATA_PATH.format(chunk_index=data_idx["chunk"], file_index=data_idx["file"])
+        if dst_path.exists():
+            if not concatenate_data or (get_parquet_file_size_in_mb(dst_path) + get_parquet_file_size_in_mb(src_path)
+                                        >= data_files_size_in_mb):
+                data_idx["chunk"], data_idx["file"] = update_chunk_file_indices(data_idx["chunk"], data_idx["file"],
+                                                                                chunk_size)
+                dst_path = dst_meta.root / DEFAULT_DATA_PATH.format(chunk_index=data_idx["chunk"],
+                                                                    file_index=data_idx["file"])
+            else:
+                existing = pq.read_table(dst_path)
+                table = pa.concat_tables([existing, table.cast(existing.schema)])
+        dst_path.parent.mkdir(parents=True, exist_ok=True)
+        write_table_one_row_group_per_episode(table, dst_path)
+        src_to_dst[(chunk, file)] = (data_idx["chunk"], data_idx["file"])
+    data_idx["src_to_dst"] = src_to_dst
+    return data_idx
 
 
 def _refold_stats(root: Path) -> None:
