@@ -117,3 +117,21 @@ def rounded(obj: Any, digits: int = 6) -> Any:
     if isinstance(obj, np.integer | np.bool_):
         return obj.item()
     return obj
+
+
+def rank_and_world(rank: int = -1, world_size: int = 0) -> tuple[int, int]:
+    """(rank, world_size) of a sharded stage: the given values, else the launcher's environment
+    (``RANK``/``WORLD_SIZE`` from torchrun, Accelerate or a Slurm wrapper; else ``LOCAL_RANK``/
+    ``LOCAL_WORLD_SIZE``; else 0 of 1).
+
+    Raises:
+        UsageError: the rank is outside the world size.
+    """
+    from eventvla.errors import UsageError
+
+    env = os.environ
+    world = world_size if world_size > 0 else int(env.get("WORLD_SIZE", env.get("LOCAL_WORLD_SIZE", 1)))
+    rank = rank if rank >= 0 else int(env.get("RANK", env.get("LOCAL_RANK", 0)))
+    if not 0 <= rank < world:
+        raise UsageError(f"rank {rank} outside world_size {world} (from rank=/world_size= or RANK/WORLD_SIZE)")
+    return rank, world

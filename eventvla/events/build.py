@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -41,7 +40,7 @@ from eventvla.events.shards import (
     pairs_table,
     ranks_done,
 )
-from eventvla.io import atomic_write_json, is_done
+from eventvla.io import atomic_write_json, is_done, rank_and_world
 from eventvla.keys import ACTION
 from eventvla.training import ensure_same_run
 
@@ -109,13 +108,8 @@ class BuildEventsError(InputError):
 
 
 def dist_env(cfg: BuildEventsConfig) -> tuple[int, int]:
-    """(rank, world_size) from the config or the torchrun / Accelerate environment."""
-    env = os.environ
-    world = cfg.world_size if cfg.world_size > 0 else int(env.get("WORLD_SIZE", env.get("LOCAL_WORLD_SIZE", 1)))
-    rank = cfg.rank if cfg.rank >= 0 else int(env.get("RANK", env.get("LOCAL_RANK", 0)))
-    if not 0 <= rank < world:
-        raise BuildEventsError(f"rank {rank} outside world_size {world}")
-    return rank, world
+    """(rank, world_size) from the config or the torchrun / Accelerate environment (``eventvla.io.rank_and_world``)."""
+    return rank_and_world(cfg.rank, cfg.world_size)
 
 
 class EpisodeFrames(Sequence):

@@ -20,6 +20,7 @@ from eventvla.ingest.config import ImportConfig
 from eventvla.ingest.errors import LogError
 from eventvla.ingest.readers import RawMessage, read_log
 from eventvla.ingest.resample import event_frames, hold, latency_stats, make_grid, ok_runs
+from eventvla.keys import ACTION, STAMP_PREFIX, STATE, image_key
 
 
 @dataclass
@@ -37,7 +38,7 @@ class Episode:
 
     @property
     def num_frames(self) -> int:
-        return len(self.frames["observation.state"])
+        return len(self.frames[STATE])
 
 
 @dataclass
@@ -239,11 +240,11 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
             index = held[name][0][keep]
             if name in tm.cameras:
                 size = tuple(tm.cameras[name].image_size or tm.image_size)
-                frames[f"observation.images.{name}"] = _images(path, i, streams[name], samples[name], index, size)
+                frames[image_key(name)] = _images(path, i, streams[name], samples[name], index, size)
             else:
-                key = "observation.state" if name == "state" else "action"
+                key = STATE if name == "state" else ACTION
                 frames[key] = samples[name][index].astype(np.float32)
-            frames[f"stamp.{name}"] = ((stamps_ns[name][index] - origin_ns) * 1e-9).reshape(-1, 1)
+            frames[STAMP_PREFIX + name] = ((stamps_ns[name][index] - origin_ns) * 1e-9).reshape(-1, 1)
         if cfg.on_gap == "keep":
             frames["valid"] = ok_all[keep].astype(np.int8).reshape(-1, 1)
         events, lost_events = {}, {}

@@ -44,6 +44,7 @@ from eventvla.ingest.writer import (
     split_logs,
 )
 from eventvla.io import DONE_MARKER, is_done, temp_sibling
+from eventvla.io import rank_and_world as io_rank_and_world
 
 __all__ = ["ImportReport", "add_episode", "features", "import_logs", "rank_and_world"]
 
@@ -97,18 +98,9 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
 
 
 def rank_and_world(cfg: ImportConfig) -> tuple[int, int]:
-    """(rank, world_size) from the config or the torchrun / Slurm-launcher environment
-    (``RANK``/``WORLD_SIZE``, else ``LOCAL_RANK``/``LOCAL_WORLD_SIZE``), as ``eventvla build-events``.
-
-    Raises:
-        UsageError: the rank is outside the world size.
-    """
-    env = os.environ
-    world = cfg.world_size if cfg.world_size > 0 else int(env.get("WORLD_SIZE", env.get("LOCAL_WORLD_SIZE", 1)))
-    rank = cfg.rank if cfg.rank >= 0 else int(env.get("RANK", env.get("LOCAL_RANK", 0)))
-    if not 0 <= rank < world:
-        raise UsageError(f"rank {rank} outside world_size {world} (from rank=/world_size= or RANK/WORLD_SIZE)")
-    return rank, world
+    """(rank, world_size) from the config or the launcher's environment, as ``eventvla build-events``
+    (``eventvla.io.rank_and_world``: ``RANK``/``WORLD_SIZE``, else ``LOCAL_RANK``/``LOCAL_WORLD_SIZE``)."""
+    return io_rank_and_world(cfg.rank, cfg.world_size)
 
 
 def rank_dir(output_dir: Path | str, rank: int) -> Path:

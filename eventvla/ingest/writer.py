@@ -31,6 +31,7 @@ from eventvla.episodes import CONDITION_COLUMN, CONDITIONS, TASK_COLUMN, Episode
 from eventvla.ingest.config import ImportConfig
 from eventvla.ingest.decode import Episode, LogResult, decode_log
 from eventvla.ingest.errors import EXIT_OK, EXIT_RECOVERED_WITH_LOSS, EXIT_SKIPPED, LogError
+from eventvla.keys import ACTION, STAMP_PREFIX, STATE, image_key
 
 
 @dataclass
@@ -111,12 +112,12 @@ def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for cam, spec in tm.cameras.items():
         h, w = spec.image_size or tm.image_size
-        out[f"observation.images.{cam}"] = {"dtype": "video" if cfg.use_videos else "image",
+        out[image_key(cam)] = {"dtype": "video" if cfg.use_videos else "image",
                                             "shape": (h, w, 3), "names": ["height", "width", "channels"]}
-    out["observation.state"] = {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]}
-    out["action"] = {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]}
+    out[STATE] = {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]}
+    out[ACTION] = {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]}
     for stream in [*tm.cameras, "state", "action"]:
-        out[f"stamp.{stream}"] = {"dtype": "float64", "shape": (1,), "names": None}
+        out[STAMP_PREFIX + stream] = {"dtype": "float64", "shape": (1,), "names": None}
     for event in tm.events:
         out[f"event.{event}"] = {"dtype": "int8", "shape": (1,), "names": None}
     # The episode's own metadata, on every frame, so that lerobot's dataset tools (which keep data
