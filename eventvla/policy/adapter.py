@@ -154,13 +154,30 @@ def _lerobot_config(spec: VariantSpec, pcfg: PolicyConfig, features: dict[str, A
     if isinstance(names, dict):  # lerobot sometimes nests names as {"motors": [...]}
         names = next(iter(names.values()))
     return PI05Config(
-        device=device, dtype=pcfg.dtype, chunk_size=pcfg.chunk_size, n_action_steps=pcfg.chunk_size,
+        device=device, dtype=torch_dtype(pcfg.dtype), chunk_size=pcfg.chunk_size, n_action_steps=pcfg.chunk_size,
         image_resolution=(pcfg.image_size, pcfg.image_size), tokenizer_max_length=pcfg.tokenizer_max_length,
         num_inference_steps=pcfg.num_inference_steps, use_relative_actions=pcfg.use_relative_actions,
         relative_exclude_joints=["gripper"], action_feature_names=list(names) if names else None,
         input_features=inputs,
         output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=tuple(features[ACTION]["shape"]))},
     )
+
+
+def torch_dtype(name: str | torch.dtype) -> torch.dtype:
+    """``policy.dtype`` (``float32`` or ``bfloat16``, as written in conf/ and eventvla.json) as a torch dtype.
+
+    lerobot 0.7's ``PI05Config.dtype`` is a ``torch.dtype`` (0.6 took the string); eventvla keeps the
+    string in its own configs and artifacts (JSON) and converts here, at the lerobot boundary.
+
+    Raises:
+        InputError: any other name.
+    """
+    if isinstance(name, torch.dtype):
+        return name
+    allowed = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+    if name not in allowed:
+        raise InputError(f"policy.dtype={name!r}: expected one of {sorted(allowed)}")
+    return allowed[name]
 
 
 def _construct(spec: VariantSpec, config: PI05Config, meta: bool = False) -> PI05Policy:
@@ -237,6 +254,26 @@ class ChunkOutput:
     actions: torch.Tensor
     actions_model: torch.Tensor
     features: torch.Tensor
+
+
+def camera_features(captured: Sequence[torch.Tensor], n_cams: int, batch_size: int) -> torch.Tensor:
+    """The projector outputs of one forward as (B, n_cams, tokens, width).
+
+    lerobot 0.7 embeds all cameras in one vision call in eval mode (``PI05Pytorch._embed_images``:
+    the cameras concatenated camera-major, ``(n_cams * B, tokens, width)``); in training mode, or
+    with one camera, the projector runs once per camera with ``(B, tokens, width)``. Both give the
+    same layout here.
+
+    Raises:
+        RuntimeError: the hook saw neither layout (lerobot changed its image prefix again).
+    """
+    if len(captured) == 1 and captured[0].shape[0] == n_cams * batch_size:
+        one = captured[0]
+        return one.reshape(n_cams, batch_size, *one.shape[1:]).transpose(0, 1)
+    if len(captured) >= n_cams and all(c.shape[0] == batch_size for c in captured[:n_cams]):
+        return torch.stack(list(captured[:n_cams]), dim=1)
+    raise RuntimeError(f"vision hook saw {[tuple(c.shape) for c in captured]}; expected one "
+                       f"({n_cams}*{batch_size}, tokens, width) call or {n_cams} calls of ({batch_size}, ...)")
 
 
 class VisionEncoder(nn.Module):
@@ -390,7 +427,7 @@ class PolicyHandle:
                     images, img_masks, tokens, masks, noise=None if noise is None else noise.to(device), **kwargs)
         finally:
             hook.remove()
-        features = torch.stack(captured[: len(self.cameras)], dim=1)
+        features = camera_features(captured, len(self.cameras), batch.size)
         actions = self._postprocess(actions_model[:, :, : self.action_dim].float(), batch.raw_state)
         return ChunkOutput(actions=actions, actions_model=actions_model.float().cpu(), features=features.cpu())
 
@@ -593,13 +630,19 @@ def save_policy(handle: PolicyHandle, out_dir: Path | str, extra: dict | None = 
     else:
         handle.policy.save_pretrained(str(out))
         meta["kind"] = "full"
-    if handle.tokenizer_dir is not None:
-        shutil.copytree(handle.tokenizer_dir, out / TOKENIZER_SUBDIR, dirs_exist_ok=True)
     if handle.stats is not None:
         atomic_write_json(out / STATS_FILE, stats_to_json(handle.stats))
         pre, post, _ = handle.processors()
-        pre.save_pretrained(str(out))  # lerobot's own processor files, for lerobot tools
+        # lerobot's own processor files, for lerobot tools. Since 0.7 its tokenizer step saves the
+        # tokenizer it loaded into <out>/tokenizer/ (re-serialised, with its own additions to
+        # tokenizer_config.json) and names it relatively; the copy below then puts the adapter's
+        # files back, byte for byte, under the same name, so both readers share one directory.
+        pre.save_pretrained(str(out))
         post.save_pretrained(str(out))
+    if handle.tokenizer_dir is not None:
+        target = out / TOKENIZER_SUBDIR
+        if target.resolve() != handle.tokenizer_dir.resolve():
+            shutil.copytree(handle.tokenizer_dir, target, dirs_exist_ok=True)
     meta.update({
         "format": FORMAT, "variant": handle.variant, "sizes": handle.spec.to_dict(),
         "policy_config": dataclasses.asdict(handle.pcfg), "cameras": list(handle.cameras),

@@ -131,6 +131,10 @@ def _quantile_stats(x: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def batch_for_policy(item_batch: dict[str, Any], cameras: tuple[str, ...]) -> dict[str, Any]:
-    """The keys of a collated dataset batch that the pre-processor needs."""
-    keep = (*cameras, STATE, ACTION, TASK)
+    """The keys of a collated dataset batch that the pre-processor needs.
+
+    ``action_is_pad`` marks the chunk steps past the episode end; lerobot 0.7's pi05 leaves them out
+    of the loss (0.6 trained on the repeated last action).
+    """
+    keep = (*cameras, STATE, ACTION, f"{ACTION}_is_pad", TASK)
     return {k: item_batch[k] for k in keep if k in item_batch}
