@@ -34,10 +34,13 @@ def test_estimator_anchor_from_the_policy_forward_equals_bundle_encoding(run_dir
 @pytest.mark.parametrize("scheduler,kw", [("event", {}), ("rtc", {"delay_steps": 8})])
 def test_controller_drives_the_world_in_sim_time(run_dir, policy, scheduler, kw):
     ctl = Controller(run_dir / "bundle", policy, scheduler=scheduler, task="pick_place", clock="sim", **kw)
+    # 60 ticks: the event scheduler's gap request (tick 5 + H - d = 50) comes whatever the random
+    # decoder scores (an event before it depends on the seed's weights, which lerobot 0.7 changed)
+    steps = 60
     with World(WorldConfig(image_size=64, seed=3, time_limit_s=2.5)) as world:
-        result = run_episode(world, ctl.runtime, max_steps=40)
+        result = run_episode(world, ctl.runtime, max_steps=steps)
     s = result.summary
-    assert result.actions.shape == (40, 4) and np.isfinite(result.actions).all()
+    assert result.actions.shape == (steps, 4) and np.isfinite(result.actions).all()
     assert s["starved_ticks"] == 0 and s["initial_wait_ticks"] == ctl.scheduler_config.delay_steps
     assert s["causes"]["initial"] == 1 and s["inferences"] >= 2
     json.dumps(ctl.records())
