@@ -16,7 +16,9 @@ lock_hash=$( (cat "$LOCK"; grep -v '^version' pyproject.toml | sed -n '/^depende
 ENV_ROOT=${EVENTVLA_ENV_ROOT:-${XDG_CACHE_HOME:-$HOME/.cache}/eventvla/envs}
 SHARED="$ENV_ROOT/py312-$lock_hash"
 THIN="$ROOT/.venv"
-clone_stamp="$lock_hash $(sha256sum pyproject.toml | cut -c1-12) $ROOT"
+PLUGIN=plugins/lerobot_strategy_eventvla
+plugin_hash=$( [[ -f "$PLUGIN/pyproject.toml" ]] && sha256sum "$PLUGIN/pyproject.toml" | cut -c1-12 || echo none)
+clone_stamp="$lock_hash $(sha256sum pyproject.toml | cut -c1-12) $plugin_hash $ROOT"
 
 if [[ -f "$THIN/.eventvla-stamp" && "$(cat "$THIN/.eventvla-stamp")" == "$clone_stamp" && -f "$SHARED/.complete" ]]; then
   exit 0
@@ -72,6 +74,11 @@ site_shared=$("$SHARED/bin/python" -c 'import sysconfig; print(sysconfig.get_pat
 echo "import site; site.addsitedir('$site_shared')" > "$site_thin/_eventvla_shared_env.pth"
 # Editable install of this clone only; build deps (setuptools) come from the shared env.
 PYTHONWARNINGS=ignore quiet "$THIN/bin/python" -m pip install -q --no-deps --no-build-isolation -e "$ROOT"
+# lerobot imports plugins by distribution name (lerobot_strategy_*): this one registers eventvla's
+# policy type, sim robot, event engine and strategy with lerobot-rollout (eventvla/lerobot_plugin).
+if [[ -f "$ROOT/$PLUGIN/pyproject.toml" ]]; then
+  PYTHONWARNINGS=ignore quiet "$THIN/bin/python" -m pip install -q --no-deps --no-build-isolation -e "$ROOT/$PLUGIN"
+fi
 # The shared env's tools (lerobot-train, accelerate, torchrun, ruff, pytest) run with the thin
 # interpreter so that they see this clone's eventvla.
 for tool in "$SHARED"/bin/*; do

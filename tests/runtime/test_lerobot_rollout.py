@@ -1,0 +1,124 @@
+"""``lerobot-rollout`` drives the MuJoCo world with an eventvla policy and bundle, end to end, on the CPU.
+
+The command line is the documented one (README, "lerobot-rollout"): eventvla's strategy, sim robot and
+exported policy, once with the event engine on the bundle's estimator and once with lerobot's own RTC
+engine. Both write ``rollout.json`` with the episode outcome and the accounting. (Here, beside the
+runtime's fixtures: the run folder with a tiny policy and its bundle is built once per session.)
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from eventvla.policy.adapter import (
+    LEROBOT_POLICY_TYPE,
+    export_lerobot_checkpoint,
+    handle_for_lerobot_policy,
+    load_policy,
+)
+
+INSTRUCTION = "pick the cube and place it on the plate"
+
+
+@pytest.fixture(scope="session")
+def lerobot_policy(run_dir):
+    return export_lerobot_checkpoint(run_dir / "finetune" / "final", run_dir / "lerobot_policy")
+
+
+def _rollout_command() -> list[str]:
+    """``lerobot-rollout`` where the plugin distribution is installed, else the equivalent module."""
+    exe = Path(sys.executable).parent / "lerobot-rollout"
+    from importlib import metadata
+
+    try:
+        metadata.distribution("lerobot_strategy_eventvla")
+    except metadata.PackageNotFoundError:
+        return [sys.executable, "-m", "eventvla.lerobot_plugin"]
+    return [str(exe)] if exe.is_file() else [shutil.which("lerobot-rollout") or "lerobot-rollout"]
+
+
+def rollout(out: Path, policy: Path, engine_args: list[str], seed: int = 0, time_limit_s: float = 2.0,
+            condition: str = "dynamic", timeout: float = 300) -> dict:
+    args = [*_rollout_command(), "--strategy.type=eventvla", f"--strategy.output_dir={out}",
+            f"--policy.path={policy}", "--device=cpu", "--robot.type=eventvla_sim", "--robot.world.task=pick_place",
+            f"--robot.world.condition={condition}", f"--robot.world.seed={seed}", "--robot.world.image_size=64",
+            f"--robot.world.time_limit_s={time_limit_s}",
+            f"--task={INSTRUCTION}", "--fps=30", "--play_sounds=false", "--status_interval_s=0", *engine_args]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "OMP_NUM_THREADS": "2",
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    res = subprocess.run(args, capture_output=True, text=True, env=env, timeout=timeout)
+    assert res.returncode == 0, res.stderr[-4000:]
+    return json.loads((out / "rollout.json").read_text())
+
+
+def event_args(run_dir: Path, clock: str = "sim") -> list[str]:
+    return ["--inference.type=event", f"--inference.bundle={run_dir / 'bundle'}",
+            "--inference.bundle_task=pick_place", f"--inference.clock={clock}",
+            f"--inference.accounting_path={run_dir / 'rollout_event_accounting.json'}"]
+
+
+RTC_ARGS = ["--inference.type=rtc", "--inference.rtc.execution_horizon=10"]
+
+
+def test_exported_policy_names_its_type_and_sizes(lerobot_policy):
+    config = json.loads((lerobot_policy / "config.json").read_text())
+    assert config["type"] == LEROBOT_POLICY_TYPE
+    assert json.loads(config["eventvla_variant"])["vlm"]["width"] == 64  # the tiny sizes, not the stock ones
+    assert (lerobot_policy / "tokenizer" / "tokenizer.json").is_file()
+
+
+def test_lerobot_loads_the_exported_policy_with_its_sizes_and_weights(run_dir, lerobot_policy):
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    import eventvla.lerobot_plugin  # noqa: F401  (what lerobot-rollout imports first)
+
+    config = PreTrainedConfig.from_pretrained(str(lerobot_policy))
+    config.pretrained_path = lerobot_policy
+    loaded = get_policy_class(config.type).from_pretrained(str(lerobot_policy), config=config)
+    handle = handle_for_lerobot_policy(loaded, lerobot_policy)
+    reference = load_policy(run_dir / "finetune" / "final", device="cpu")
+    assert handle.num_parameters() == reference.num_parameters() < 1_000_000
+    g = torch.Generator().manual_seed(0)
+    frame = {**{c: torch.rand(3, 64, 64, generator=g) for c in reference.cameras},
+             "observation.state": torch.zeros(4), "task": INSTRUCTION}
+    a = handle.predict_chunk(handle.make_batch([frame]), handle.flow_noise([5]))
+    b = reference.predict_chunk(reference.make_batch([frame]), reference.flow_noise([5]))
+    assert torch.equal(a.actions, b.actions) and torch.equal(a.features, b.features)
+
+
+def test_event_engine_runs_an_episode_and_writes_outcome_and_accounting(run_dir, lerobot_policy, tmp_path):
+    record = rollout(tmp_path / "event", lerobot_policy, event_args(run_dir))
+    assert record["engine"] == "event"
+    outcome, acc = record["outcome"], record["accounting"]
+    assert outcome["done"] and outcome["ticks"] == 60 and set(outcome["stages"]) == {"pick", "avoid", "place", "full"}
+    summary = acc["summary"]
+    assert acc["source"] == "eventvla.runtime" and summary["ticks"] == 60
+    assert summary["causes"]["initial"] == 1 and sum(summary["causes"].values()) == summary["inferences"] >= 2
+    # sim clock: the first chunk joins d ticks after the first tick, and every chunk on time
+    assert outcome["initial_wait_ticks"] == summary["initial_wait_ticks"] == acc["chunks"][0]["delay_steps"]
+    assert summary["deadline_misses"] == 0 and summary["estimator_evaluations"] > 0
+    assert json.loads((run_dir / "rollout_event_accounting.json").read_text())["summary"] == summary
+
+
+def test_lerobots_rtc_engine_runs_beside_it(lerobot_policy, tmp_path):
+    record = rollout(tmp_path / "rtc", lerobot_policy, RTC_ARGS)
+    assert record["engine"] == "rtc"
+    assert record["outcome"]["done"] and record["outcome"]["ticks"] == 60
+    assert record["accounting"]["summary"]["inferences"] >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("engine", ["event", "rtc"])
+def test_a_full_episode_per_engine(run_dir, lerobot_policy, tmp_path, engine):
+    args = event_args(run_dir, clock="wall") if engine == "event" else RTC_ARGS
+    record = rollout(tmp_path / engine, lerobot_policy, args, seed=3, time_limit_s=12.0, timeout=900)
+    outcome = record["outcome"]
+    assert outcome["done"] and outcome["ticks"] >= 30 and record["wall_s"] > 0
+    assert outcome["perturbations"]  # the dynamic condition perturbs the scene
