@@ -22,7 +22,7 @@ Usage:
     lerobot-rollout --strategy.type=eventvla --strategy.output_dir=runs/rollout/event \
         --inference.type=event --inference.bundle=runs/sim/bundle --inference.bundle_task=pick_place \
         --policy.path=runs/sim/lerobot_policy --robot.type=eventvla_sim --robot.world.task=pick_place \
-        --task="pick the cube and place it on the plate" --device=cpu
+        --task="pick up the red cube and place it on the plate" --device=cpu
 """
 
 from eventvla.lerobot_plugin import engine, robot, strategy  # noqa: F401  (registration on import)

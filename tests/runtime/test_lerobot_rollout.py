@@ -22,8 +22,9 @@ from eventvla.policy.adapter import (
     handle_for_lerobot_policy,
     load_policy,
 )
+from eventvla.sim.scene import INSTRUCTIONS
 
-INSTRUCTION = "pick the cube and place it on the plate"
+INSTRUCTION = INSTRUCTIONS["pick_place"]  # what the policies of the sim presets are trained on
 
 
 @pytest.fixture(scope="session")
@@ -119,6 +120,10 @@ def test_lerobots_rtc_engine_runs_beside_it(lerobot_policy, tmp_path):
 def test_a_full_episode_per_engine(run_dir, lerobot_policy, tmp_path, engine):
     args = event_args(run_dir, clock="wall") if engine == "event" else RTC_ARGS
     record = rollout(tmp_path / engine, lerobot_policy, args, seed=3, time_limit_s=12.0, timeout=900)
-    outcome = record["outcome"]
-    assert outcome["done"] and outcome["ticks"] >= 30 and record["wall_s"] > 0
-    assert outcome["perturbations"]  # the dynamic condition perturbs the scene
+    outcome, summary = record["outcome"], record["accounting"]["summary"]
+    assert outcome["done"] and outcome["ticks"] == 360 and outcome["starved_ticks"] == 0
+    # wall clock: lerobot's loop paces 30 Hz, so the 12 s episode takes about 12 s
+    assert 10.0 < record["wall_s"] < 60.0
+    assert summary["inferences"] >= 360 // 50
+    if engine == "event":
+        assert summary["causes"]["initial"] == 1 and summary["ticks"] == 360
