@@ -118,3 +118,23 @@ def test_a_lerobot_061_checkpoint_loads_and_gives_its_actions():
     np.testing.assert_array_equal(batch.inputs["observation.language.tokens"].numpy(), expected["tokens"])
     np.testing.assert_allclose(out.actions.numpy(), expected["actions"], atol=1e-6)
     np.testing.assert_allclose(out.features.numpy(), expected["features"], atol=1e-6)
+
+
+@pytest.mark.gpu
+def test_cuda_bf16_features_stay_close_to_the_float32_bundle_encoder():
+    # lerobot 0.7 runs the vision tower under bf16 autocast on CUDA when the policy is bf16 (eval
+    # only); the bundle's encoder is a float32 copy without autocast. The policy's anchor features
+    # and the bundle's current features then differ by bf16 rounding: bounded here, measured by
+    # benchmarks/policy_pi05_gpu.py on the full model. (Not yet run: no GPU in the session that wrote it.)
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    p = build_policy(PolicyConfig(device="cuda", dtype="bfloat16", num_inference_steps=2), FEATURES,
+                     synthetic_stats(), seed=0)
+    fs = frames(4, seed=3)
+    out = p.predict_chunk(p.make_batch(fs), p.flow_noise(range(4)))
+    images = torch.stack([torch.stack([f[c] for c in p.cameras]) for f in fs]).cuda()
+    with torch.no_grad():
+        direct = p.vision_encoder()(images).float().cpu()
+    relative = float((direct - out.features).norm() / direct.norm())
+    print(f"relative feature difference, bf16 autocast vs float32 encoder: {relative:.2e}")
+    assert relative < 0.05
