@@ -5,7 +5,8 @@ lerobot 0.7 picks its engine in ``lerobot.inference.factory.create_inference_eng
 :class:`EventInferenceConfig` therefore subclasses ``SyncInferenceConfig`` (lerobot builds its cheap
 sync engine for it, never called) and eventvla's strategy (``--strategy.type=eventvla``,
 :mod:`eventvla.lerobot_plugin.strategy`) puts :class:`EventInferenceEngine` in its place before the
-control loop starts.
+control loop starts; the config refuses ``--inference.type=event`` given on the command line with
+another strategy (the placeholder would run plain per-tick inference).
 
 The engine is eventvla's runtime (``eventvla.runtime.api.Controller``) behind lerobot's engine
 interface: every ``get_action`` is one control tick. The bundle's estimator scores the observation
@@ -37,6 +38,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.configs import parser
 from lerobot.inference import InferenceEngine, InferenceEngineConfig, SyncInferenceConfig
 
 from eventvla.errors import InputError
@@ -48,6 +50,7 @@ from eventvla.runtime.api import Controller
 logger = logging.getLogger(__name__)
 
 ENGINE_TYPE = "event"
+STRATEGY_TYPE = "eventvla"  # eventvla.lerobot_plugin.strategy registers it under this name
 
 
 @InferenceEngineConfig.register_subclass(ENGINE_TYPE)
@@ -85,6 +88,13 @@ class EventInferenceConfig(SyncInferenceConfig):
             raise InputError("--inference.type=event needs --inference.bundle=<bundle folder>")
         if self.clock not in ("wall", "sim"):
             raise InputError(f"--inference.clock={self.clock!r}: expected 'wall' or 'sim'")
+        # Another strategy would run the placeholder sync engine lerobot builds for this config, i.e.
+        # plain per-tick inference, silently. Read from the command line, as lerobot reads --policy.path.
+        strategy = parser.get_type_arg("strategy")
+        if parser.parse_arg("inference.type") == ENGINE_TYPE and strategy != STRATEGY_TYPE:
+            raise InputError(f"--inference.type={ENGINE_TYPE} needs --strategy.type={STRATEGY_TYPE} (got "
+                             f"{strategy or 'the default, base'}): lerobot's engine factory cannot build it, "
+                             "eventvla's strategy installs it")
 
     def overrides(self) -> dict[str, int]:
         return {k: v for k, v in (("delay_steps", self.delay_steps), ("gap_steps", self.gap_steps)) if v is not None}

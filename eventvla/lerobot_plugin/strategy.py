@@ -31,7 +31,7 @@ from typing import Any
 from lerobot.rollout import BaseStrategy, RolloutStrategyConfig
 
 from eventvla.io import atomic_write_json
-from eventvla.lerobot_plugin.engine import EventInferenceConfig, EventInferenceEngine
+from eventvla.lerobot_plugin.engine import STRATEGY_TYPE, EventInferenceConfig, EventInferenceEngine
 from eventvla.lerobot_plugin.robot import EventvlaSim
 from eventvla.provenance import versions
 
@@ -41,7 +41,7 @@ RECORD_FILE = "rollout.json"
 RECORD_FORMAT = "eventvla.lerobot_rollout/1"
 
 
-@RolloutStrategyConfig.register_subclass("eventvla")
+@RolloutStrategyConfig.register_subclass(STRATEGY_TYPE)
 @dataclass
 class EventvlaStrategyConfig(RolloutStrategyConfig):
     """Options of ``--strategy.type=eventvla``.

@@ -67,6 +67,19 @@ def event_args(run_dir: Path, clock: str = "sim") -> list[str]:
 RTC_ARGS = ["--inference.type=rtc", "--inference.rtc.execution_horizon=10"]
 
 
+def test_event_config_refuses_another_strategy_and_a_missing_bundle(monkeypatch):
+    from eventvla.errors import InputError
+    from eventvla.lerobot_plugin.engine import EventInferenceConfig
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", "--inference.type=event", "--strategy.type=base"])
+    with pytest.raises(InputError, match="needs --strategy.type=eventvla"):
+        EventInferenceConfig(bundle="runs/x/bundle")
+    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", "--inference.type=event", "--strategy.type=eventvla"])
+    assert EventInferenceConfig(bundle="runs/x/bundle").type == "event"
+    with pytest.raises(InputError, match="needs --inference.bundle"):
+        EventInferenceConfig()
+
+
 def test_exported_policy_names_its_type_and_sizes(lerobot_policy):
     config = json.loads((lerobot_policy / "config.json").read_text())
     assert config["type"] == LEROBOT_POLICY_TYPE
