@@ -206,7 +206,9 @@ def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Mod
         "estimator": {
             "inputs": "forward(anchor_features, current_images); encode(images); "
                       "score_images(anchor_images, current_images)",
-            "images": "float32 (B, n_cams, 3, h, w) in [0, 1], cameras in the order of 'cameras'",
+            "images": f"float32 (B, {len(cams)}, 3, {h}, {w}) in [0, 1]: the one accepted input (image_shape), "
+                      "cameras in the order of 'cameras'; 'resolution' is the policy's internal size after "
+                      "its resize-with-pad, not an input size",
             "cameras": cams, "image_shape": [c, h, w], "resolution": list(res),
             "feature_shape": list(feats.shape[1:]), "score": "(B,) float32, event-label units (>= 0)",
             "device": device, "dtype": dtype,

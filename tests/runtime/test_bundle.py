@@ -28,6 +28,7 @@ def test_bundle_layout_and_metadata(run_dir):
     assert meta["provenance"]["versions"]["torch"] == torch.__version__.split("+")[0] or \
         meta["provenance"]["versions"]["torch"] == torch.__version__
     assert meta["verification"]["max_abs_diff"] <= 1e-5
+    assert meta["estimator"]["images"].startswith("float32 (B, 2, 3, 64, 64) in [0, 1]: the one accepted input")
     # another scheduler than the recorded one gets its preset as recorded from conf/scheduler at export
     assert bundle.scheduler_config(name="fixed_gap") == SchedulerConfig(name="fixed_gap", gap_steps=25)
     rtc = bundle.scheduler_config(name="rtc")
