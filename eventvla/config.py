@@ -137,6 +137,15 @@ def _describe(err: Exception) -> str:
     return " ".join(parts) + (f" (key: {key})" if key else "")
 
 
+def scheduler_presets() -> dict[str, dict[str, Any]]:
+    """Every scheduler preset of ``conf/scheduler/`` as ``{name: fields}`` (comments dropped): read by the
+    simulated methods and recorded in the bundle at export."""
+    from omegaconf import OmegaConf
+
+    return {p.stem: dict(OmegaConf.to_container(OmegaConf.load(p)))
+            for p in sorted((CONF_DIR / "scheduler").glob("*.yaml"))}
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A dataclass config as plain JSON-able data (paths and enums as strings)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))

@@ -252,16 +252,6 @@ def check_calibrated_with(sched: SchedulerConfig, thresholds: dict[str, Any], pa
                               f"export with the calibrated value")
 
 
-def scheduler_presets() -> dict[str, dict[str, Any]]:
-    """Every preset of ``conf/scheduler/`` (recorded in the bundle, read by ``Bundle.scheduler_config``)."""
-    from omegaconf import OmegaConf
-
-    from eventvla.config import CONF_DIR
-
-    return {p.stem: dict(OmegaConf.to_container(OmegaConf.load(p)))
-            for p in sorted((CONF_DIR / "scheduler").glob("*.yaml"))}
-
-
 def export_bundle(cfg: ExportConfig) -> Path:
     """``eventvla export``: loads the fine-tuned policy's vision encoder, the decoder and the
     thresholds, and writes the bundle to ``cfg.output_dir``.
@@ -269,7 +259,7 @@ def export_bundle(cfg: ExportConfig) -> Path:
     Raises:
         BundleError: A missing or inconsistent input (the message names the file and the field).
     """
-    from eventvla.config import to_dict, to_yaml
+    from eventvla.config import scheduler_presets, to_dict, to_yaml
     from eventvla.events.decoder import load_decoder
     from eventvla.events.trigger import load_thresholds
     from eventvla.policy.adapter import PolicyCheckpointError, load_policy
@@ -303,7 +293,7 @@ def export_bundle(cfg: ExportConfig) -> Path:
         "thresholds": {"percentile": thresholds["percentile"], "consecutive": thresholds["consecutive"],
                        "tasks": {t: float(e["threshold"]) for t, e in thresholds["tasks"].items()}},
         "scheduler": scheduler_params(sched),
-        "scheduler_presets": scheduler_presets(),
+        "scheduler_presets": scheduler_presets(),  # read by Bundle.scheduler_config
         "policy": {"variant": policy.variant, "chunk_size": policy.chunk_size, "action_dim": policy.action_dim,
                    "max_action_dim": policy.max_action_dim, "checkpoint": str(policy_dir.resolve()),
                    "checkpoint_sha256": sha256_tree(policy_dir)},

@@ -140,8 +140,7 @@ def ensure_same_run(out_dir: Path | str, config: dict[str, Any], ignore: Iterabl
         error: ``out_dir`` holds a run made with another config.
     """
     out = Path(out_dir)
-    ignored = set(ignore)
-    current = {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignored}
+    current = _comparable(config, ignore)
     saved = out / RUN_CONFIG
     if saved.is_file():
         before = json.loads(saved.read_text())
@@ -152,13 +151,17 @@ def ensure_same_run(out_dir: Path | str, config: dict[str, Any], ignore: Iterabl
                         "or overwrite=true / delete it to start over")
         return
     if record:
-        record_run(out, config, ignored)
+        record_run(out, config, ignore)
 
 
 def record_run(out_dir: Path | str, config: dict[str, Any], ignore: Iterable[str] = ()) -> None:
     """Writes ``<out_dir>/run_config.json``: ``config`` minus ``ignore`` (what :func:`ensure_same_run` checks)."""
     from eventvla.io import atomic_write_json
 
+    atomic_write_json(Path(out_dir) / RUN_CONFIG, _comparable(config, ignore))
+
+
+def _comparable(config: dict[str, Any], ignore: Iterable[str]) -> dict[str, Any]:
+    """``config`` as plain JSON values, without the keys in ``ignore``."""
     ignored = set(ignore)
-    atomic_write_json(Path(out_dir) / RUN_CONFIG,
-                      {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignored})
+    return {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignored}

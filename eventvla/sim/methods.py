@@ -52,15 +52,14 @@ STAGES = ("pick", "avoid", "place", "full")
 
 @functools.cache
 def _preset(name: str) -> dict[str, Any]:
-    """``conf/scheduler/<name>.yaml`` as a dict (comments dropped)."""
-    from omegaconf import OmegaConf
+    """``conf/scheduler/<name>.yaml`` as a dict (:func:`eventvla.config.scheduler_presets`)."""
+    from eventvla.config import CONF_DIR, scheduler_presets
 
-    from eventvla.config import CONF_DIR
-
-    path = CONF_DIR / "scheduler" / f"{name}.yaml"
-    if not path.is_file():
-        raise UsageError(f"{path}: missing; the scheduler preset of method(s) using '{name}'")
-    return dict(OmegaConf.to_container(OmegaConf.load(path)))
+    presets = scheduler_presets()
+    if name not in presets:
+        raise UsageError(f"{CONF_DIR / 'scheduler' / (name + '.yaml')}: missing; the scheduler preset of "
+                         f"method(s) using '{name}'")
+    return presets[name]
 
 
 def method_preset(method: str) -> dict[str, Any]:
