@@ -5,4 +5,4 @@ defaults:
   - _self_
   - policy: tiny
 dataset_dir: runs/sim/base_corpus
-steps: 5000
+steps: 10000

@@ -1,10 +1,12 @@
 # @package _global_
 # The base corpus that stands in for pi05's pretraining: 200 static episodes per task (400 in all)
-# over wide, mirrored layouts, at a smaller image size (same cameras; the dataset resizes anyway).
+# over scattered layouts (gripper, cube and plate anywhere on the reachable table: every direction
+# of travel, every gripper-to-plate placement), at a smaller image size (same cameras; the dataset
+# resizes anyway).
 # Seeds start at 100000 so that they never repeat a demonstration layout.
 output_dir: runs/sim/base_logs
 condition: static
-layout: wide
+layout: scatter
 seed: 100000
 image_size: 96
 episodes:

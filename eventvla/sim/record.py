@@ -72,7 +72,7 @@ class RecordConfig:
         seed: Seed of the first episode; episode ``i`` of a (task, condition) uses ``seed + i``.
         format: ``mcap``, ``bag`` or ``both``.
         image_size: Square camera images (pixels).
-        layout: ``default`` or ``wide`` (the base corpus: wider, mirrored layouts).
+        layout: ``default``, ``wide`` (wider, mirrored) or ``scatter`` (anywhere; the base corpus).
         jpeg_quality: JPEG quality of the compressed images (0..100).
         reaction_delay_s: The scripted operator's reaction delay.
         time_limit_s: Longest episode (s of sim time).

@@ -36,7 +36,7 @@ TABLE_HALF = (0.45, 0.35)
 
 TASKS = ("pick_place", "moving_target")
 CONDITIONS = ("static", "dynamic")
-LAYOUTS = ("default", "wide")
+LAYOUTS = ("default", "wide", "scatter")
 INSTRUCTIONS = {
     "pick_place": "pick up the red cube and place it on the plate",
     "moving_target": "place the red cube on the plate",
@@ -136,11 +136,16 @@ def sample_layout(rng: np.random.Generator, task: str, condition: str, layout: s
     """Draws one episode's layout.
 
     ``default`` keeps the cube on the left and the plate on the right (the transport region in
-    between); ``wide`` (the base corpus) widens every range and mirrors half of the episodes.
+    between); ``wide`` widens every range and mirrors half of the episodes; ``scatter`` (the base
+    corpus) puts gripper, cube and plate anywhere on the reachable table, so that every direction of
+    travel and every gripper-to-plate placement is demonstrated (a plate that slid away leaves the
+    gripper in such a placement).
     """
     if task not in TASKS or condition not in CONDITIONS or layout not in LAYOUTS:
         raise ValueError(f"task {task!r} / condition {condition!r} / layout {layout!r}: expected one of "
                          f"{TASKS} / {CONDITIONS} / {LAYOUTS}")
+    if layout == "scatter":
+        return _scatter_layout(rng, task, condition)
     wide = layout == "wide"
     span = 1.5 if wide else 1.0
     sign = -1.0 if wide and rng.random() < 0.5 else 1.0
@@ -160,5 +165,46 @@ def sample_layout(rng: np.random.Generator, task: str, condition: str, layout: s
         line = plate_xy - cube_xy
         normal = np.array([-line[1], line[0]]) / np.linalg.norm(line)
         obstacle_xy = cube_xy + frac * line + normal * rng.uniform(-0.03, 0.03)
+    max_moves = int(rng.integers(2, 4)) if condition == "dynamic" else 0
+    return Layout(cube_xy, plate_xy, obstacle_xy, hand_start, holding, max_moves)
+
+
+def _uniform_xy(rng: np.random.Generator, half: tuple[float, float]) -> np.ndarray:
+    return np.array([rng.uniform(-half[0], half[0]), rng.uniform(-half[1], half[1])])
+
+
+def _segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    u = float(np.clip((point - a) @ (b - a) / max(float((b - a) @ (b - a)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(point - (a + u * (b - a))))
+
+
+def _scatter_layout(rng: np.random.Generator, task: str, condition: str) -> Layout:
+    """The ``scatter`` layout: rejection-sampled placements anywhere on the reachable table."""
+    holding = task == "moving_target"
+    min_travel = 0.12 if holding else 0.28   # as far as a slid plate (moving) / the transport region (pick)
+    while True:
+        cube_xy = _uniform_xy(rng, (0.26, 0.15))
+        plate_xy = _uniform_xy(rng, (0.24, 0.16))
+        if np.linalg.norm(plate_xy - cube_xy) >= min_travel:
+            break
+    obstacle_xy = OBSTACLE_PARK[:2].copy()
+    if task == "pick_place" and condition == "static":
+        line = plate_xy - cube_xy
+        normal = np.array([-line[1], line[0]]) / np.linalg.norm(line)
+        obstacle_xy = cube_xy + rng.uniform(0.4, 0.6) * line + normal * rng.uniform(-0.03, 0.03)
+    if holding:
+        hand_start = np.array([cube_xy[0], cube_xy[1], rng.uniform(0.11, 0.14)])
+    else:
+        # Anywhere above the table with a standing hand clear of the straight way to the cube; when
+        # the hand stands close to the cube, beside the cube away from it.
+        away = (cube_xy - obstacle_xy) / max(float(np.linalg.norm(cube_xy - obstacle_xy)), 1e-9)
+        hand_xy = np.clip(cube_xy + 0.08 * away, [-0.28, -0.22], [0.28, 0.22])
+        for _ in range(100):
+            candidate = _uniform_xy(rng, (0.26, 0.2))
+            if (np.linalg.norm(candidate - cube_xy) > 0.05
+                    and _segment_distance(obstacle_xy, candidate, cube_xy) > 0.1):
+                hand_xy = candidate
+                break
+        hand_start = np.array([*hand_xy, rng.uniform(0.13, 0.17)])
     max_moves = int(rng.integers(2, 4)) if condition == "dynamic" else 0
     return Layout(cube_xy, plate_xy, obstacle_xy, hand_start, holding, max_moves)

@@ -28,6 +28,29 @@ _DT = 1.0 / CONTROL_HZ
 REACTION_DELAY_S = 0.3
 
 
+def _pass_side(obstacle: np.ndarray, normal: np.ndarray, offset: float,
+               path_offset: np.ndarray | None = None) -> float:
+    """Which side of the hand the operator passes: ``+1`` along ``normal``, ``-1`` against it.
+
+    A hand that stands in the scene from the start is passed by one rule read at a glance: in front
+    of it (toward the front camera, smaller y) or, on a path that runs front to back, on its left
+    (smaller x). A rule that hangs on the centimetres by which the hand sits off the straight path
+    makes the demonstrations bimodal, and a cloned policy averages the two modes into the hand. A
+    hand that moves into the path (``path_offset``: the path's closest point minus the hand) is
+    passed on the side the path already runs, as a person swerves. Either way the other side is
+    taken only when the first leaves the workspace.
+    """
+    if path_offset is None:
+        side = -np.sign(normal[1]) if abs(normal[1]) >= 0.35 else -np.sign(normal[0])
+    else:
+        side = np.sign(normal @ path_offset) or -np.sign(normal @ obstacle)
+    side = float(side) or 1.0
+    via = obstacle + side * normal * offset
+    if abs(via[1]) > 0.23 or abs(via[0]) > 0.28:
+        side = -side
+    return side
+
+
 class ScriptedTeleop:
     """Phase machine (approach, descend, close, lift, transport, lower, release, retreat).
 
@@ -184,11 +207,9 @@ class ScriptedTeleop:
         normal = np.array([-seg[1], seg[0]]) / length
         key = (round(float(obstacle[0]), 2), round(float(obstacle[1]), 2))
         if self._side is None or self._side[0] != key:
-            side = np.sign(normal @ (closest - obstacle)) or -np.sign(normal @ obstacle) or 1.0
-            via = obstacle + side * normal * self.clearance * 1.3
-            if abs(via[1]) > 0.23 or abs(via[0]) > 0.28:
-                side = -side
-            self._side = (key, float(side))
+            standing = bool(np.linalg.norm(obstacle - self.world.layout.obstacle_xy[:2]) < 1e-6)
+            self._side = (key, _pass_side(obstacle, normal, self.clearance * 1.3,
+                                          None if standing else closest - obstacle))
         via_xy = obstacle + self._side[1] * normal * self.clearance * 1.3
         via = np.array([via_xy[0], via_xy[1], goal[2]])
         # Near a hand in the way people slow down: brake as if the goal were close.

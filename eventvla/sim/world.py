@@ -56,7 +56,7 @@ class WorldConfig:
         condition: ``static`` or ``dynamic`` (the perturbation protocol).
         image_size: Square camera images (pixels).
         seed: Seeds the layout and the protocol's draws.
-        layout: ``default`` or ``wide`` (wider ranges, mirrored half of the time; the base corpus).
+        layout: ``default``, ``wide`` (wider ranges, mirrored half of the time) or ``scatter`` (anywhere; the base corpus).
         time_limit_s: ``done`` turns true at this sim time at the latest.
         settle_s: ``done`` turns true this long after every stage succeeded.
         render: Render the cameras (off for physics-only rollouts and tests).

@@ -3,7 +3,7 @@
 BASE_RECORD=(sim_preset=base_corpus)
 RECORD=(sim_preset=default)
 IMPORT=(use_videos=false)  # PNG frames: training decodes them far faster than AV1 video on a CPU
-TRAIN_BASE=()  # conf/train_base.yaml: 5000 steps on the DART base corpus
+TRAIN_BASE=()  # conf/train_base.yaml: 10000 steps on the DART base corpus
 FINETUNE=(steps=600 checkpoint_every=200)
 EVENTS=(batch_size=32)
 DECODER=(steps=2000)

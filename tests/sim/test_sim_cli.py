@@ -25,7 +25,7 @@ def test_record_cli_bad_value_is_a_user_error(tmp_path):
 def test_base_corpus_preset_composes():
     result = CliRunner().invoke(app, ["sim", "record", "--print-config", "sim_preset=base_corpus"])
     assert result.exit_code == 0
-    assert "layout: wide" in result.output and "static: 200" in result.output
+    assert "layout: scatter" in result.output and "static: 200" in result.output
 
 
 def test_video_cli_writes_a_decodable_mp4(tmp_path):

@@ -8,12 +8,13 @@ SEEDS = (0, 1, 2)
 
 @pytest.mark.parametrize("task", ["pick_place", "moving_target"])
 @pytest.mark.parametrize("condition", ["static", "dynamic"])
-def test_teleop_completes_the_task(teleop_episode, task, condition):
+@pytest.mark.parametrize("layout", ["default", "scatter"])
+def test_teleop_completes_the_task(teleop_episode, task, condition, layout):
     for seed in SEEDS:
-        w, _, _ = teleop_episode(task, condition, seed)
-        assert w.stages() == {"pick": True, "avoid": True, "place": True, "full": True}, (task, condition, seed)
+        w, _, _ = teleop_episode(task, condition, seed, layout=layout)
+        assert w.stages() == {"pick": True, "avoid": True, "place": True, "full": True}, (task, condition, seed, layout)
         assert not w.obstacle_contact and w.t < 9.0
-        if condition == "dynamic":
+        if condition == "dynamic" and layout == "default":  # a short scattered transport may leave no room
             assert w.perturbations, "a dynamic episode without perturbation"
 
 
@@ -56,3 +57,39 @@ def test_operators_vary_per_episode():
         a, b = ScriptedTeleop(w, seed=1), ScriptedTeleop(w, seed=2)
         assert a.vmax != b.vmax and a.carry_z != b.carry_z
         assert ScriptedTeleop(w, seed=1).vmax == a.vmax
+
+
+def _pass_offset_y(world, observations):
+    """How far in y the gripper passes the standing hand at its closest (negative: in front of it)."""
+    xy = np.array([o.state[:2] for o in observations])
+    closest = int(np.argmin(np.linalg.norm(xy - world.layout.obstacle_xy, axis=1)))
+    return float(xy[closest, 1] - world.layout.obstacle_xy[1])
+
+
+@pytest.mark.parametrize("layout", ["default", "scatter"])
+def test_a_standing_hand_is_always_passed_on_the_same_side(teleop_episode, layout):
+    # One rule (in front of the hand), whatever centimetres the hand sits off the straight path: the
+    # demonstrations of a static obstacle are unimodal. The old rule split them about 13 to 17.
+    seeds = range(40, 52) if layout == "default" else range(40, 46)
+    offsets = []
+    for seed in seeds:
+        w, _, obs = teleop_episode("pick_place", "static", seed, layout=layout)
+        assert w.stages()["full"], (layout, seed)
+        offsets.append(_pass_offset_y(w, obs))
+    if layout == "default":  # paths run left to right: always in front
+        assert max(offsets) < -0.05, offsets
+
+
+def test_scatter_layouts_cover_the_table_and_stay_doable():
+    from eventvla.sim.scene import sample_layout
+
+    rng = np.random.default_rng(0)
+    pick = [sample_layout(rng, "pick_place", "static", "scatter") for _ in range(300)]
+    moving = [sample_layout(rng, "moving_target", "static", "scatter") for _ in range(300)]
+    # Every direction of travel (not only left to right) and plates on both sides of the gripper.
+    travel = np.array([lay.plate_xy - lay.cube_xy for lay in pick + moving])
+    angles = np.degrees(np.arctan2(travel[:, 1], travel[:, 0]))
+    assert np.histogram(angles, bins=8, range=(-180, 180))[0].min() > 10
+    assert all(np.linalg.norm(lay.plate_xy - lay.cube_xy) >= 0.28 for lay in pick)
+    assert all(np.linalg.norm(lay.plate_xy - lay.cube_xy) >= 0.12 for lay in moving)
+    assert all(np.allclose(lay.hand_start[:2], lay.cube_xy) and lay.holding for lay in moving)
