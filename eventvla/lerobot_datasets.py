@@ -70,6 +70,11 @@ def aggregate_lerobot_datasets(roots: list[Path], root: Path | str, repo_id: str
     (:func:`_aggregate_image_data`): lerobot re-embeds every PNG through an HF ``datasets`` map
     (10 of the 12.7 s of merging two 6-episode halves at 128 px), for the same bytes.
 
+    The sources' episode tables are read without their ``stats/`` columns by pyarrow
+    (:func:`_episodes_without_stats`, the table lerobot's ``load_episodes`` returns): lerobot reads
+    every stats column through HF ``datasets`` first and drops them after (0.8 of the 1.0 s of
+    merging two 8-episode halves).
+
     ``meta/stats.json`` is then folded again from the merged episodes' own stats, in episode order, as
     ``save_episode`` folds them: lerobot 0.6.1 aggregates the sources' ``stats.json`` as they are, so the
     renumbered columns (``index``, ``episode_index``, ``task_index``) kept each source's own ranges.
@@ -79,16 +84,34 @@ def aggregate_lerobot_datasets(roots: list[Path], root: Path | str, repo_id: str
 
     import datasets.utils.logging
     import tqdm
-    from lerobot.datasets import aggregate
+    from lerobot.datasets import aggregate, dataset_metadata
 
     _quiet()
     quiet_tqdm = types.SimpleNamespace(tqdm=functools.partial(tqdm.tqdm, disable=True))
     with mock.patch.object(aggregate, "tqdm", quiet_tqdm), \
             mock.patch.object(datasets.utils.logging, "enable_progress_bar", lambda: None), \
-            mock.patch.object(aggregate, "aggregate_data", functools.partial(_aggregate_image_data, aggregate.aggregate_data)):
+            mock.patch.object(aggregate, "aggregate_data", functools.partial(_aggregate_image_data, aggregate.aggregate_data)), \
+            mock.patch.object(dataset_metadata, "load_episodes", _episodes_without_stats):
         aggregate.aggregate_datasets([repo_id] * len(roots), repo_id, roots=[Path(r) for r in roots],
                                      aggr_root=Path(root))
     _refold_stats(Path(root))
+
+
+def _episodes_without_stats(local_dir: Path) -> Any:
+    """lerobot's ``load_episodes`` (``meta/episodes/*/*.parquet`` in file order, ``stats/`` columns
+    dropped) read by pyarrow, not by HF ``datasets`` (which builds features for every stats column
+    before they are dropped, and memory-maps a copy into its cache)."""
+    import datasets
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.utils import EPISODES_DIR
+
+    paths = sorted((Path(local_dir) / EPISODES_DIR).glob("*/*.parquet"))
+    if not paths:
+        raise FileNotFoundError(f"Provided directory does not contain any parquet file: {Path(local_dir) / EPISODES_DIR}")
+    tables = [pq.read_table(p, columns=[c for c in pq.read_schema(p).names if not c.startswith("stats/")])
+              for p in paths]
+    return datasets.Dataset(pa.concat_tables(tables))
 
 
 def _aggregate_image_data(lerobot_aggregate_data, src_meta, dst_meta, data_idx, data_files_size_in_mb, chunk_size,

@@ -83,6 +83,19 @@ def test_two_workers_write_the_dataset_one_worker_writes(sim_inputs, cfg_for, tm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w1", "w2"]  # no sub-dataset or temporary left
 
 
+def test_the_merge_reads_the_episode_table_lerobot_reads(sim_inputs, cfg_for, tmp_path):
+    # The merge reads each source's episodes without their stats columns through pyarrow: the same
+    # columns, types and rows as lerobot's load_episodes (HF datasets reads every stats column first).
+    from lerobot.datasets.io_utils import load_episodes
+
+    from eventvla.lerobot_datasets import _episodes_without_stats
+
+    import_logs(cfg_for(sim_inputs[:2], "workers=1", output=tmp_path / "d"))
+    ours, theirs = _episodes_without_stats(tmp_path / "d"), load_episodes(tmp_path / "d")
+    assert ours.features == theirs.features and not any(k.startswith("stats/") for k in ours.features)
+    assert ours.to_dict() == theirs.to_dict() and ours.num_rows == 2
+
+
 def test_two_workers_with_videos_give_the_same_videos(sim_inputs, cfg_for, tmp_path):
     import av
 
