@@ -194,7 +194,7 @@ def write_dataset(root: Path, logs: list[Path], cfg: ImportConfig, on_log: Calla
             if dataset is None:
                 dataset = create_lerobot_dataset(cfg.repo_id, cfg.topic_map.fps, features(cfg, result.names),
                                                  root=root, robot_type=cfg.topic_map.robot_type,
-                                                 use_videos=cfg.use_videos)
+                                                 use_videos=cfg.use_videos, encoder_threads=_threads)
                 part.names, part.names_source = result.names, result.path
             add_episode(dataset, ep)
             part.infos.append(episode_info(len(part.infos), ep))
@@ -248,11 +248,19 @@ def merge_parts(root: Path, parts: list[Part], repo_id: str, consume: bool = Fal
 
 # ---------------------------------------------------------------------------- worker processes
 _progress = None  # in a worker: the queue that counts finished logs for the parent's progress bar
+_threads: int | None = None  # in a worker: its share of the CPUs (None: the libraries' own defaults)
 
 
-def _set_progress(q) -> None:
-    global _progress
-    _progress = q
+def _init_worker(q, threads: int) -> None:
+    """A worker's progress queue, and its share of the CPUs for every library that would otherwise
+    start one thread per core in each worker: the video encoder (SVT-AV1's ``lp``), OpenCV and torch."""
+    global _progress, _threads
+    _progress, _threads = q, threads
+    import cv2
+    import torch
+
+    cv2.setNumThreads(threads)
+    torch.set_num_threads(threads)
 
 
 def _write_part(root: Path, logs: list[Path], cfg: ImportConfig) -> Part:
@@ -267,7 +275,8 @@ def _write_parts(scratch: Path, shares: list[list[Path]], cfg: ImportConfig, on_
     ctx = mp.get_context(_start_method(cfg.start_method))
     done = ctx.Queue()
     scratch.mkdir(parents=True, exist_ok=True)
-    with ProcessPoolExecutor(len(shares), mp_context=ctx, initializer=_set_progress, initargs=(done,)) as pool:
+    threads = max(1, (os.cpu_count() or 1) // len(shares))
+    with ProcessPoolExecutor(len(shares), mp_context=ctx, initializer=_init_worker, initargs=(done, threads)) as pool:
         futures = [pool.submit(_write_part, scratch / f"part-{k:05d}", share, cfg) for k, share in enumerate(shares)]
         parts: list[Part] = []
         first: Part | None = None  # the first part with episodes: every later one needs its names

@@ -114,6 +114,31 @@ def test_two_workers_with_videos_give_the_same_videos(sim_inputs, cfg_for, tmp_p
             np.testing.assert_array_equal(x, y)
 
 
+def test_each_worker_runs_on_its_share_of_the_cpus(sim_inputs, cfg_for, tmp_path, monkeypatch):
+    # Every worker's video encoder, OpenCV and torch get cpu_count // workers threads: with each
+    # library's default (one thread per core in every worker) 2 workers were 1.50x of 1 worker on
+    # 2 cores, with the share 1.65x (benchmarks/ingest_speed.py).
+    import eventvla.lerobot_datasets as lerobot_datasets
+
+    real, seen = lerobot_datasets.create_lerobot_dataset, tmp_path / "seen"
+    seen.mkdir()
+
+    def recording(*args, **kwargs):  # runs in the forked worker: what it was given, into a file
+        import cv2
+        import torch
+
+        (seen / str(os.getpid())).write_text(json.dumps(
+            [kwargs.get("encoder_threads"), cv2.getNumThreads(), torch.get_num_threads()]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(lerobot_datasets, "create_lerobot_dataset", recording)
+    import_logs(cfg_for(sim_inputs[:2], "workers=2", output=tmp_path / "w2"))
+    share = max(1, (os.cpu_count() or 1) // 2)
+    workers = [json.loads(f.read_text()) for f in seen.iterdir()]
+    assert len(workers) == 2 and all(w == [share, share, share] for w in workers), workers
+    assert not (seen / str(os.getpid())).exists()  # the parent wrote nothing itself
+
+
 def test_the_first_bad_log_in_input_order_fails_the_import_as_with_one_worker(make_log, cfg_for, tmp_path,
                                                                               leftovers):
     logs = [make_log(f"pick_place/dynamic/ep{k}.mcap", seed=k + 1, duration_s=1.5) for k in range(3)]
