@@ -23,7 +23,7 @@ test-slow: env
 
 ## Ruff, then the import contracts of pyproject.toml ([tool.importlinter]).
 lint: env
-	.venv/bin/ruff check eventvla tests benchmarks pipelines
+	.venv/bin/ruff check eventvla tests benchmarks pipelines tools
 	.venv/bin/lint-imports
 
 ## The embedded pipeline on the default preset (see pipelines/README.md).

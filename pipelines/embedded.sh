@@ -38,16 +38,28 @@ stage() {
   printf '%s\t%d\n' "$name" $((SECONDS - start)) >> "$TIMINGS"
 }
 
-# --- the base policy (cached by the hash of the configs that produce it) -----------------------
-base_key=$( { $EV sim record --print-config "${BASE_RECORD[@]}" output_dir=@;
-              $EV import-logs --print-config "${IMPORT[@]}" output_dir=@;
-              $EV train-base --print-config "${TRAIN_BASE[@]}" dataset_dir=@ output_dir=@; } | sha256sum | cut -c1-16)
+# --- the base policy (shipped, or built once per machine and cached by its configs' hash) ---------
+# pipelines/base/<preset>/ may ship a base built by these same configs (provenance.json says by which
+# command, commit and machine); it is used when its key matches and no cached build exists.
+# EVENTVLA_REBUILD_BASE=1 ignores it and builds the base here (three stages, under an hour on 2 cores).
+base_key=$(pipelines/base_key.sh "$PRESET")
 BASE=${EVENTVLA_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/eventvla}/base/$base_key
-mkdir -p "$BASE"
-stage base-record "$BASE/logs/record_summary.json" $EV sim record "${BASE_RECORD[@]}" output_dir="$BASE/logs"
-stage base-import "$BASE/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$BASE/logs]" output_dir="$BASE/dataset"
-stage train-base "$BASE/train/_SUCCESS" $EV train-base "${TRAIN_BASE[@]}" dataset_dir="$BASE/dataset" output_dir="$BASE/train"
-ln -sfn "$BASE/train/final" "$RUN/base"
+SHIPPED=pipelines/base/$PRESET
+shipped_key=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["key"])' \
+  "$SHIPPED/provenance.json" 2>/dev/null || true)
+if [[ ${EVENTVLA_REBUILD_BASE:-0} != 1 && ! -e "$BASE/train/_SUCCESS" && "$shipped_key" == "$base_key" ]]; then
+  echo "[base] shipped checkpoint $SHIPPED/final (key $base_key; $SHIPPED/provenance.json; EVENTVLA_REBUILD_BASE=1 rebuilds it)"
+  ln -sfn "$PWD/$SHIPPED/final" "$RUN/base"
+else
+  if [[ -n "$shipped_key" && "$shipped_key" != "$base_key" ]]; then
+    echo "[base] $SHIPPED was built from other configs (key $shipped_key, these give $base_key): building the base"
+  fi
+  mkdir -p "$BASE"
+  stage base-record "$BASE/logs/record_summary.json" $EV sim record "${BASE_RECORD[@]}" output_dir="$BASE/logs"
+  stage base-import "$BASE/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$BASE/logs]" output_dir="$BASE/dataset"
+  stage train-base "$BASE/train/_SUCCESS" $EV train-base "${TRAIN_BASE[@]}" dataset_dir="$BASE/dataset" output_dir="$BASE/train"
+  ln -sfn "$BASE/train/final" "$RUN/base"
+fi
 
 # --- the method on this run's demonstrations ---------------------------------------------------
 stage record "$RUN/sim_logs/record_summary.json" $EV sim record "${RECORD[@]}" output_dir="$RUN/sim_logs"
