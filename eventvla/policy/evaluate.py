@@ -30,6 +30,9 @@ import numpy as np
 from eventvla.episodes import read_episode_infos
 from eventvla.keys import ACTION
 
+# Chunk steps whose x-y-z error is reported on its own (``policy_mm_step<k>``, ``hold_mm_step<k>``).
+MM_STEPS = (0, 10, 25, 45)
+
 
 def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_stride: int = 10,
                     max_episodes: int = 20, batch_size: int = 16, device: str = "cpu",
@@ -46,7 +49,8 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
         "static_source": str, ...}``; each block: ``policy_mse``, ``hold_mse``, ``ratio_to_hold``
         (normalised space, all dims), ``policy_mse_xyz``, ``hold_mse_xyz``, ``ratio_to_hold_xyz``
         (without the gripper), ``policy_mm`` / ``hold_mm`` (mean abs x, y, z error in mm over the chunk),
-        ``policy_mm_step0`` / ``hold_mm_step0`` (first action, signed mean in ``policy_bias_mm_step0``),
+        ``policy_mm_step<k>`` / ``hold_mm_step<k>`` for k in ``MM_STEPS`` (the k-th action of the chunk;
+        the first action's signed mean in ``policy_bias_mm_step0``),
         ``policy_gripper_agreement`` / ``hold_gripper_agreement`` (0..1), ``anchors``, ``episodes``.
     """
     import torch
@@ -130,8 +134,10 @@ def _errors(policy, demo, pred, name: str, xyz: slice) -> dict[str, float]:
     diff_mm = (pred[:, xyz] - demo[:, xyz]) * 1000.0
     out = {f"{name}_mse": float(((npred - nd) ** 2).mean()),
            f"{name}_mse_xyz": float(((npred[:, xyz] - nd[:, xyz]) ** 2).mean()),
-           f"{name}_mm": float(diff_mm.abs().mean()), f"{name}_mm_step0": float(diff_mm[0].abs().mean()),
-           f"{name}_bias_mm_step0": float(diff_mm[0].mean())}
+           f"{name}_mm": float(diff_mm.abs().mean()), f"{name}_bias_mm_step0": float(diff_mm[0].mean())}
+    # by step index: how far into the chunk the open-loop prediction stays usable (the longest gap runs
+    # H - d of these actions without a new observation)
+    out.update({f"{name}_mm_step{k}": float(diff_mm[k].abs().mean()) for k in MM_STEPS if k < len(diff_mm)})
     if policy.action_dim > 3:  # the gripper: the last action dimension, a 0 (closed) .. 1 (open) command
         out[f"{name}_gripper_agreement"] = float(((pred[:, -1] > 0.5) == (demo[:, -1] > 0.5)).float().mean())
     return out

@@ -75,6 +75,10 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     block = report["static"]
     assert 0 <= block["hold_mm_step0"] < 10 and block["policy_mm"] > 0 and block["hold_mm"] > block["hold_mm_step0"]
     assert 0 <= block["policy_gripper_agreement"] <= 1 and 0 <= block["hold_gripper_agreement"] <= 1
+    from eventvla.policy.evaluate import MM_STEPS
+
+    steps = sorted(int(k.removeprefix("policy_mm_step")) for k in block if k.startswith("policy_mm_step"))
+    assert steps == [k for k in MM_STEPS if k < meta["chunk_size"]] and steps
     assert block["ratio_to_hold_xyz"] == block["policy_mse_xyz"] / block["hold_mse_xyz"]
 
     # The adapter reloads in a fresh, offline process and predicts the same chunk for the same noise.
