@@ -42,8 +42,8 @@ stage() {
 # pipelines/base/<preset>/ may ship a base built by these same configs (provenance.json says by which
 # command, commit and machine); it is used when its key matches and no cached build exists.
 # EVENTVLA_REBUILD_BASE=1 ignores it and builds the base here (three stages, under an hour on 2 cores).
-base_key=$(pipelines/base_key.sh "$PRESET")
-BASE=${EVENTVLA_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/eventvla}/base/$base_key
+BASE=$(pipelines/base_key.sh --cache-dir "$PRESET")
+base_key=${BASE##*/}
 SHIPPED=pipelines/base/$PRESET
 shipped_key=$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["key"])' \
   "$SHIPPED/provenance.json" 2>/dev/null || true)

@@ -22,15 +22,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from eventvla.io import atomic_dir, atomic_write_json
+
 REPO = Path(__file__).resolve().parents[1]
-# The training state (optimizer, checkpoints/) stays in the cache; the policy is what ships.
-SKIP = {"checkpoints"}
-
-
-def _cache_root() -> Path:
-    if os.environ.get("EVENTVLA_CACHE"):
-        return Path(os.environ["EVENTVLA_CACHE"])
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "eventvla"
 
 
 def _cpu_name() -> str:
@@ -51,9 +45,10 @@ def _seconds(timings: Path, stage: str) -> int | None:
 
 
 def ship(preset: str, run_dir: Path) -> Path:
-    key = subprocess.run([REPO / "pipelines/base_key.sh", preset], check=True, capture_output=True,
-                         text=True).stdout.strip()
-    base = _cache_root() / "base" / key
+    # the cache folder of this preset's base (pipelines/base_key.sh owns that rule); its name is the key
+    base = Path(subprocess.run([REPO / "pipelines/base_key.sh", "--cache-dir", preset], check=True,
+                               capture_output=True, text=True).stdout.strip())
+    key = base.name
     train = base / "train"
     if not (train / "_SUCCESS").is_file():
         sys.exit(f"{train}/_SUCCESS: missing; the base of preset {preset!r} (key {key}) is not built here. "
@@ -81,12 +76,10 @@ def ship(preset: str, run_dir: Path) -> Path:
         "stage_seconds": {s: _seconds(timings, s) for s in ("base-record", "base-import", "train-base")},
     }
     target = REPO / "pipelines" / "base" / preset
-    tmp = target.with_name(f"{preset}.tmp-ship")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(final, tmp / "final", ignore=lambda _d, names: [n for n in names if n in SKIP])
-    (tmp / "provenance.json").write_text(json.dumps(provenance, indent=2) + "\n")
-    shutil.rmtree(target, ignore_errors=True)
-    tmp.rename(target)
+    # final/ is the policy alone (the training state stays in the cache's train/checkpoints/)
+    with atomic_dir(target, overwrite=True) as tmp:
+        shutil.copytree(final, tmp / "final")
+        atomic_write_json(tmp / "provenance.json", provenance)
     size = sum(p.stat().st_size for p in target.rglob("*") if p.is_file())
     print(f"shipped {final} -> {target} ({size / 1e6:.1f} MB, key {key})")
     return target
