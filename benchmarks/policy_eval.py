@@ -19,6 +19,7 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=10)
     ap.add_argument("--max-episodes", type=int, default=20)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="flow-noise scale (0: deterministic flow)")
     ap.add_argument("--static-episodes", default="", help="comma-separated static episodes to score "
                     "(default: the checkpoint's held-out ones)")
     args = ap.parse_args()
@@ -26,7 +27,8 @@ def main() -> None:
 
     report = evaluate_policy(args.checkpoint, args.dataset, anchor_stride=args.stride,
                              max_episodes=args.max_episodes, device=args.device,
-                             static_episodes=[int(x) for x in args.static_episodes.split(",") if x] or None)
+                             static_episodes=[int(x) for x in args.static_episodes.split(",") if x] or None,
+                             noise_scale=args.noise_scale)
     print(json.dumps(report, indent=2))
 
 

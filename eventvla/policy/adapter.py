@@ -313,6 +313,10 @@ class PolicyHandle:
         spec: The variant's sizes. ``variant``: its name.
         config: The lerobot ``PI05Config``. ``stats``: normalisation statistics (tensors).
         metadata: What ``eventvla.json`` records (kind, base checkpoint, ...).
+        noise_scale: Scale of the flow noise that :meth:`flow_noise` draws (an inference setting, not
+            saved): 1 = pi05's standard normal (training's and lerobot's sampling); below 1 samples
+            nearer the flow's mode, 0 = the deterministic flow from zero noise (every seed gives the
+            same chunk).
     """
 
     def __init__(self, policy: PI05Policy, spec: VariantSpec, pcfg: PolicyConfig, stats: dict | None,
@@ -326,6 +330,7 @@ class PolicyHandle:
         self._rtc_config = rtc_config
         self._rtc_processor = None
         self._processors = None
+        self.noise_scale = 1.0
 
     # -- description
     @property
@@ -391,9 +396,9 @@ class PolicyHandle:
         return PolicyBatch(inputs=self.preprocess(batch), raw_state=state.clone(), size=len(frames))
 
     def flow_noise(self, seeds: Sequence[int]) -> torch.Tensor:
-        """(B, H, max_action_dim) standard normal flow noise, one CPU generator per seed."""
+        """(B, H, max_action_dim) flow noise, one CPU generator per seed: ``noise_scale`` x standard normal."""
         shape = (self.chunk_size, self.max_action_dim)
-        return torch.stack([torch.randn(shape, generator=torch.Generator().manual_seed(int(s))) for s in seeds])
+        return self.noise_scale * torch.stack([torch.randn(shape, generator=torch.Generator().manual_seed(int(s))) for s in seeds])
 
     # -- inference
     def predict_chunk(self, batch: PolicyBatch, noise: torch.Tensor | None = None, inference_delay: int | None = None,

@@ -36,13 +36,14 @@ MM_STEPS = (0, 10, 25, 45)
 
 def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_stride: int = 10,
                     max_episodes: int = 20, batch_size: int = 16, device: str = "cpu",
-                    static_episodes: list[int] | None = None) -> dict:
+                    static_episodes: list[int] | None = None, noise_scale: float = 1.0) -> dict:
     """Chunk MSE of the policy and of holding still, per condition.
 
     Args:
         static_episodes: Static episodes to score; default: the checkpoint's held-out static episodes
             when it was trained on this dataset, else its training episodes (``static_source='train'``),
             else every static episode (``'all_static'``: a checkpoint trained on another dataset).
+        noise_scale: The policy's flow-noise scale (``PolicyHandle.noise_scale``).
 
     Returns:
         ``{"static": {...}, "dynamic": {...}, "dynamic_perturbed": {...}, "dynamic_unperturbed": {...},
@@ -59,6 +60,7 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
     from eventvla.policy.data import balanced_order
 
     policy = load_policy(checkpoint, device=device)
+    policy.noise_scale = float(noise_scale)
     infos = {e.episode_index: e for e in read_episode_infos(dataset_root)}
     training = policy.metadata.get("training", {})
     if training.get("dataset_root") != str(Path(dataset_root).resolve()):
@@ -91,7 +93,7 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
                 rows["dynamic_perturbed" if hit else "dynamic_unperturbed"].append(row)
     rows["dynamic"] = rows["dynamic_perturbed"] + rows["dynamic_unperturbed"]
     report = {k: _summary(v) for k, v in rows.items()}
-    report.update({"static_source": source, "checkpoint": str(checkpoint), "dataset_root": str(dataset_root),
+    report.update({"noise_scale": float(noise_scale), "static_source": source, "checkpoint": str(checkpoint), "dataset_root": str(dataset_root),
                    "anchor_stride": anchor_stride, "space": "normalize_actions (dataset q01/q99 -> [-1, 1])",
                    "hold": "the command being executed at the anchor (demonstrated action of the previous frame)",
                    "variant": policy.variant})

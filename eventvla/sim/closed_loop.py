@@ -111,10 +111,11 @@ class Replayer:
         threads: torch CPU threads (1: the same floating-point results on every machine).
         render_size: See ``TrialSettings.render_size``.
         chunk_source: ``policy`` or ``expert`` (see ``TrialSettings.chunk_source``).
+        noise_scale: The policy's flow-noise scale (see ``TrialSettings.noise_scale``).
     """
 
     def __init__(self, bundle: Path | str, policy: Path | str, device: str = "cpu", threads: int = 1,
-                 render_size: int = 0, chunk_source: str = "policy"):
+                 render_size: int = 0, chunk_source: str = "policy", noise_scale: float = 1.0):
         os.environ.setdefault("MUJOCO_GL", "egl")
         import torch
 
@@ -122,6 +123,8 @@ class Replayer:
         from eventvla.runtime.bundle import load_bundle
 
         check_names([], [], chunk_source)
+        if not noise_scale >= 0:
+            raise ReplayError(f"config key 'noise_scale': {noise_scale}, expected >= 0")
         if threads > 0:
             torch.set_num_threads(threads)
         self.chunk_source = chunk_source
@@ -136,6 +139,7 @@ class Replayer:
             self.policy, self.policy_matches_bundle = None, True
             return
         self.policy = load_policy(policy, device=device)
+        self.policy.noise_scale = float(noise_scale)
         if tuple(self.bundle.cameras) != tuple(self.policy.cameras):
             raise ReplayError(f"{self.bundle.path}: bundle cameras {self.bundle.cameras} differ from the policy's "
                              f"{list(self.policy.cameras)} ({policy})")

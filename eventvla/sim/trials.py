@@ -58,6 +58,8 @@ class TrialSettings:
         render_size: Size (px) the world renders at, as when the training logs were recorded; each
             image then goes through the recorder's JPEG and the importer's decode and resize, so the
             policy sees what it was trained on. 0 = render at the bundle's size, no JPEG.
+        noise_scale: Scale of the policy's flow noise (``PolicyHandle.noise_scale``): 1 = pi05's standard
+            normal sampling; 0 = the deterministic flow from zero noise (measured in the README).
         video: The optional mp4s (the first ``video.trials`` trials of each cell).
         overwrite: Recompute trials that already have a JSON (else they are skipped: resume).
     """
@@ -72,6 +74,7 @@ class TrialSettings:
     device: str = "cpu"
     threads: int = 1
     render_size: int = 128
+    noise_scale: float = 1.0
     video: VideoOptions = dataclasses.field(default_factory=VideoOptions)
     overwrite: bool = False
 
@@ -99,12 +102,14 @@ def bundle_meta(cfg: TrialSettings) -> dict:
 
 def fingerprint(cfg: TrialSettings) -> str:
     """What fixes a trial besides its (method, setting, trial): the bundle's files, the policy, the seed,
-    the time limit and the delay (read from bundle.json, no model load)."""
+    the time limit, the delay, the render size and the noise scale (read from bundle.json, no model load)."""
     doc = {"bundle": bundle_meta(cfg).get("files_sha256"), "policy": str(Path(cfg.policy_dir).resolve()),
            "seed": cfg.seed, "time_limit_s": float(cfg.time_limit_s), "delay_steps": cfg.delay_steps,
            "render_size": cfg.render_size}
     if cfg.chunk_source != "policy":  # (absent for the policy: folders written before the key still resume)
         doc["chunk_source"] = cfg.chunk_source
+    if cfg.noise_scale != 1.0:
+        doc["noise_scale"] = float(cfg.noise_scale)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -132,7 +137,7 @@ def pending(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: str
             continue
         if found != digest:
             raise ReplayError(f"{path}: made with other parameters (bundle, policy, chunk_source, seed, time_limit_s, "
-                              f"delay_steps or render_size; fingerprint {found} != {digest}); use another output_dir "
+                              f"delay_steps, render_size or noise_scale; fingerprint {found} != {digest}); use another output_dir "
                               "or overwrite=true")
     return todo
 
@@ -142,7 +147,8 @@ _WORKER: dict[str, Any] = {}
 
 def _init_worker(cfg: TrialSettings) -> None:
     _WORKER["replayer"] = Replayer(cfg.bundle_dir, cfg.policy_dir, device=cfg.device, threads=cfg.threads,
-                                   render_size=cfg.render_size, chunk_source=cfg.chunk_source)
+                                   render_size=cfg.render_size, chunk_source=cfg.chunk_source,
+                                   noise_scale=cfg.noise_scale)
 
 
 def _run_one(cfg: TrialSettings, out_dir: Path, job: TrialJob, digest: str) -> Path:

@@ -1,5 +1,6 @@
 """The policy adapter on a real tiny lerobot pi05: shapes, features hook, encoder, save/load, RTC."""
 
+import copy
 import json
 import subprocess
 import sys
@@ -35,6 +36,21 @@ def test_same_noise_same_chunk_other_noise_other_chunk(tiny_policy):
     c = p.predict_chunk(batch, p.flow_noise([9, 10])).actions
     assert torch.equal(a, b)
     assert not torch.allclose(a, c)
+
+
+def test_noise_scale_scales_the_flow_noise_and_zero_makes_sampling_deterministic(tiny_policy):
+    p = copy.copy(tiny_policy)  # the session fixture keeps pi05's standard sampling
+    assert tiny_policy.noise_scale == 1.0
+    unit = p.flow_noise([7, 8])
+    p.noise_scale = 0.5
+    assert torch.allclose(p.flow_noise([7, 8]), 0.5 * unit)
+    p.noise_scale = 0.0
+    batch = p.make_batch(frames(2))
+    a = p.predict_chunk(batch, p.flow_noise([7, 8])).actions
+    b = p.predict_chunk(batch, p.flow_noise([9, 10])).actions
+    assert torch.equal(a, b)  # every seed: the one flow from zero noise
+    assert not torch.allclose(a, tiny_policy.predict_chunk(batch, unit).actions)
+    assert tiny_policy.noise_scale == 1.0 and p.rtc().noise_scale == 0.0  # the RTC twin samples alike
 
 
 def test_post_processing_uses_the_batchs_own_state(tiny_policy):

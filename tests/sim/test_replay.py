@@ -92,6 +92,22 @@ def test_replay_resumes_and_refuses_other_parameters(run_dir, tmp_path):  # noqa
     assert rec["accounting"]["initial_wait_ticks"] == 5 and rec["scheduler"]["name"] == "sync"
 
 
+def test_noise_scale_reaches_the_policy_and_the_trial_fingerprint(run_dir, tmp_path):  # noqa: F811
+    zero = Replayer(run_dir / "bundle", run_dir / "finetune/final", noise_scale=0.0)
+    assert zero.policy.noise_scale == 0.0
+    rec = zero.run_trial("gap5", "static_obstacle", trial=0, seed=3, time_limit_s=0.5)
+    unit = Replayer(run_dir / "bundle", run_dir / "finetune/final").run_trial(
+        "gap5", "static_obstacle", trial=0, seed=3, time_limit_s=0.5)
+    assert rec["actions"] != unit["actions"]  # same world and seed, other samples
+    with pytest.raises(ValueError, match="noise_scale"):
+        Replayer(run_dir / "bundle", run_dir / "finetune/final", noise_scale=-1.0)
+    cfg = replay_cfg(run_dir, tmp_path / "r", method="gap5", setting="static_obstacle", time_limit_s=0.5)
+    replay(cfg)
+    with pytest.raises(ValueError, match="other parameters"):  # a folder of standard samples is not resumed
+        replay(replay_cfg(run_dir, tmp_path / "r", method="gap5", setting="static_obstacle", time_limit_s=0.5,
+                          noise_scale=0.0))
+
+
 def test_methods_map_to_the_papers_schedulers(run_dir):  # noqa: F811
     from eventvla.runtime.bundle import load_bundle
     from eventvla.sim.methods import scheduler_for
