@@ -65,6 +65,8 @@ class BuildEventsConfig:
         batch_size: Anchors per policy call (also frames per vision-encoder call).
         pool: Average-pool the square token grid by pool x pool before storing (1 = off).
         seed: Base seed of the flow noise; anchor j of episode e uses ``anchor_seed(seed, e, j)``.
+        noise_scale: Scale of that flow noise (``PolicyHandle.noise_scale``): label with the sampler the
+            deployment runs (1 = pi05's standard normal; 0 = the deterministic flow from zero noise).
         episodes: Episode indices to label (empty = all).
         conditions: Conditions to label.
         short_episodes: ``skip`` (reported in the manifest) or ``error`` for episodes shorter than H.
@@ -89,6 +91,7 @@ class BuildEventsConfig:
     batch_size: int = 16
     pool: int = 1
     seed: int = 0
+    noise_scale: float = 1.0
     episodes: list[int] = field(default_factory=list)
     conditions: list[str] = field(default_factory=lambda: ["static", "dynamic"])
     short_episodes: str = "skip"
@@ -230,6 +233,8 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
         raise BuildEventsError(f"short_episodes={cfg.short_episodes!r}: expected 'skip' or 'error'")
     if cfg.pool < 1 or cfg.batch_size < 1 or cfg.episodes_per_group < 1:
         raise BuildEventsError("pool, batch_size and episodes_per_group must be >= 1")
+    if not cfg.noise_scale >= 0:
+        raise BuildEventsError(f"noise_scale={cfg.noise_scale}: expected >= 0")
     root, ckpt = Path(cfg.dataset_dir), Path(cfg.checkpoint)
     if not (root / "meta" / "info.json").is_file():
         raise BuildEventsError(f"dataset_dir={root}: no meta/info.json (expected a LeRobot v3 dataset)")
@@ -260,7 +265,7 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
         "cameras": list(policy.cameras), "feature_shape": [n_cams, tokens // cfg.pool ** 2, width],
         "pool": cfg.pool, "variant": policy.variant, "checkpoint": str(ckpt),
         "checkpoint_sha256": fingerprint["checkpoint_sha256"], "dataset_dir": str(root), "base_seed": cfg.seed,
-        "seed_rule": SEED_RULE, "literal": cfg.literal,
+        "seed_rule": SEED_RULE, "noise_scale": float(cfg.noise_scale), "literal": cfg.literal,
         "label_space": "policy.normalize_actions (absolute-action q01/q99 -> [-1, 1])",
         "feature_source": "anchor frames: the predict call's own forward (projector output); "
                           "frames T-H+1..T-1: policy.vision_encoder()",
@@ -309,9 +314,11 @@ def _load(cfg: BuildEventsConfig, ckpt: Path):
     if not ckpt.is_dir():
         raise BuildEventsError(f"checkpoint={ckpt}: not a directory (expected a policy checkpoint)")
     try:
-        return load_policy(ckpt, expect_variant=cfg.variant or None, device=cfg.device or None)
+        policy = load_policy(ckpt, expect_variant=cfg.variant or None, device=cfg.device or None)
     except PolicyCheckpointError as err:
         raise BuildEventsError(f"checkpoint: {err}") from err
+    policy.noise_scale = float(cfg.noise_scale)
+    return policy
 
 
 def _episode_row(info, horizon: int) -> dict:

@@ -87,6 +87,19 @@ def test_fast_build_equals_literal_build(reference, tiny_dataset, tiny_checkpoin
                                    lit.episode_features(ep).astype(np.float32), atol=1e-3)
 
 
+def test_noise_scale_zero_labels_the_deterministic_flow(reference, tiny_dataset, tiny_checkpoint, tmp_path):
+    out, _ = reference
+    a = build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "a", episodes=[0], noise_scale=0.0))
+    build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "b", episodes=[0], noise_scale=0.0, seed=6))
+    assert a["noise_scale"] == 0.0
+    zero_a, zero_b = (EventStore(tmp_path / n).pairs([0])["score"].to_numpy() for n in ("a", "b"))
+    np.testing.assert_array_equal(zero_a, zero_b)  # no noise: the seed no longer matters
+    unit = EventStore(out).pairs([0])["score"].to_numpy()
+    assert unit.shape == zero_a.shape and not np.allclose(unit, zero_a)
+    with pytest.raises(BuildEventsError, match="noise_scale"):
+        build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "c", noise_scale=-0.5))
+
+
 def test_interrupted_build_resumes_to_the_uninterrupted_result(reference, tiny_dataset, tiny_checkpoint, tmp_path):
     out, ref_manifest = reference
     calls = []
