@@ -269,6 +269,7 @@ def evaluate(model, store, val: dict[str, np.ndarray], positives: np.ndarray, cf
     for task in sorted(set(val["task"].tolist())):
         sel = val["task"] == task
         out["per_task"][task] = {"auroc_event_vs_static": auroc(pred[positives & sel], pred[static & sel]),
+                                 "label_auroc_event_vs_static": auroc(label[positives & sel], label[static & sel]),
                                  "spearman": spearman(pred[sel], label[sel]),
                                  "n_event_pairs": int((positives & sel).sum()),
                                  "n_static_pairs": int((static & sel).sum())}

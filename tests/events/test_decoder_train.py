@@ -97,6 +97,11 @@ def test_trains_on_shards_learns_and_writes_artifacts(events, tmp_path):
     positives = event_pair_mask(val, store.episodes, fx.REACT)
     assert auroc(pred[positives], pred[val["condition"] == "static"]) == pytest.approx(
         metrics["auroc_event_vs_static"])
+    for task, block in metrics["per_task"].items():  # per task, the label itself as the score too
+        sel = val["task"] == task
+        label = val["score"].astype(np.float64)
+        assert block["label_auroc_event_vs_static"] == pytest.approx(
+            auroc(label[positives & sel], label[(val["condition"] == "static") & sel]))
     # Finished with the same config: skipped, same metrics; asking for more steps needs overwrite.
     assert train_decoder(cfg) == metrics
     with pytest.raises(DecoderError, match="finished at step 40"):
