@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +61,9 @@ class DecoderConfig:
             signal; cheap, and it makes small training sets learn much faster).
         score_scale: Label units per unit of ``expm1(u)``; the loss is on ``log1p(score / scale)``.
             0 = set by training from the training labels (the median positive label).
+        cameras: Which cameras (indices in the features' camera order, the events manifest's
+            ``cameras``) the decoder reads; empty = all. The inputs keep every camera, so the bundle,
+            the runtime and calibration are unchanged.
     """
 
     n_cams: int = 0
@@ -75,6 +78,7 @@ class DecoderConfig:
     pooling: str = "cls"
     with_difference: bool = True
     score_scale: float = 0.0
+    cameras: list[int] = field(default_factory=list)
 
     def validate(self) -> None:
         """Raises ValueError naming the field when the config cannot build a decoder."""
@@ -93,8 +97,16 @@ class DecoderConfig:
             if side * side != self.tokens:
                 raise ValueError(f"decoder.pool_grid = {self.pool_grid} needs a square token grid, but the "
                                  f"features have {self.tokens} tokens per camera; set decoder.pool_grid=0")
+        if len(set(self.cameras)) != len(self.cameras) or any(not 0 <= c < self.n_cams for c in self.cameras):
+            raise ValueError(f"decoder.cameras = {list(self.cameras)}: expected distinct indices in 0..{self.n_cams - 1} "
+                             "(the events manifest's camera order; empty = all)")
         if not self.score_scale > 0:
             raise ValueError(f"decoder.score_scale = {self.score_scale}: expected > 0 (set it from the labels)")
+
+    @property
+    def used_cameras(self) -> list[int]:
+        """The camera indices the decoder reads (``cameras``, or all)."""
+        return list(self.cameras) or list(range(self.n_cams))
 
     @property
     def tokens_per_camera(self) -> int:
@@ -118,6 +130,9 @@ class EventDecoder(nn.Module):
         super().__init__()
         cfg.validate()
         self.n_cams = cfg.n_cams
+        self.n_used = len(cfg.used_cameras)
+        self.select = self.n_used != cfg.n_cams
+        self.register_buffer("camera_index", torch.tensor(cfg.used_cameras, dtype=torch.long), persistent=False)
         self.tokens = cfg.tokens
         self.width = cfg.width
         self.pool_grid = cfg.effective_pool_grid
@@ -130,7 +145,7 @@ class EventDecoder(nn.Module):
         self.in_proj = nn.Linear(cfg.width, cfg.d_model)
         # One learned vector per segment, camera and grid position, added to the projected tokens.
         self.segment_emb = nn.Parameter(torch.randn(self.n_segments, 1, 1, cfg.d_model) * 0.02)
-        self.camera_emb = nn.Parameter(torch.randn(1, cfg.n_cams, 1, cfg.d_model) * 0.02)
+        self.camera_emb = nn.Parameter(torch.randn(1, self.n_used, 1, cfg.d_model) * 0.02)
         self.position_emb = nn.Parameter(torch.randn(1, 1, per_cam, cfg.d_model) * 0.02)
         self.cls = nn.Parameter(torch.zeros(1, 1, cfg.d_model))
         layer = nn.TransformerEncoderLayer(cfg.d_model, cfg.n_heads, cfg.ff_mult * cfg.d_model, cfg.dropout,
@@ -140,13 +155,15 @@ class EventDecoder(nn.Module):
         self.head = nn.Linear(cfg.d_model, 1)
 
     def _pool(self, z: torch.Tensor) -> torch.Tensor:
-        """(B, n_cams, tokens, width) -> (B, n_cams, per_cam, width), averaging the token grid."""
+        """(B, n_cams, tokens, width) -> (B, n_used, per_cam, width): the used cameras, token grid averaged."""
+        if self.select:
+            z = z.index_select(1, self.camera_index)
         if self.pool_grid == 0:
             return z
         b = z.shape[0]
-        grid = z.reshape(b * self.n_cams, self.side, self.side, self.width).permute(0, 3, 1, 2)
+        grid = z.reshape(b * self.n_used, self.side, self.side, self.width).permute(0, 3, 1, 2)
         pooled = nn.functional.adaptive_avg_pool2d(grid, [self.pool_grid, self.pool_grid])
-        return pooled.permute(0, 2, 3, 1).reshape(b, self.n_cams, self.pool_grid * self.pool_grid, self.width)
+        return pooled.permute(0, 2, 3, 1).reshape(b, self.n_used, self.pool_grid * self.pool_grid, self.width)
 
     def _embed(self, z: torch.Tensor, segment: int) -> torch.Tensor:
         x = self.in_proj(self.in_norm(z))

@@ -28,7 +28,7 @@ def _inputs(b=5, cfg=TINY, seed=0):
 
 
 @pytest.mark.parametrize("variant", [dict(pool_grid=2, pooling="cls"), dict(pool_grid=0, pooling="mean"),
-                                     dict(pool_grid=4, with_difference=False)])
+                                     dict(pool_grid=4, with_difference=False), dict(pool_grid=2, cameras=[1])])
 def test_scores_are_nonnegative_and_scripted_equals_eager(variant):
     torch.manual_seed(0)
     model = EventDecoder(DecoderConfig(**TINY, **variant)).eval()
@@ -61,10 +61,32 @@ def test_pooling_averages_each_camera_grid():
                                            (dict(n_heads=3), "divisible"),
                                            (dict(width=0), "decoder.width"),
                                            (dict(pooling="max"), "pooling"),
-                                           (dict(score_scale=0.0), "score_scale")])
+                                           (dict(score_scale=0.0), "score_scale"),
+                                           (dict(cameras=[2]), "decoder.cameras"),
+                                           (dict(cameras=[0, 0]), "decoder.cameras")])
 def test_bad_config_names_the_field(change, match):
     with pytest.raises(ValueError, match=match):
         EventDecoder(DecoderConfig(**{**TINY, **change}))
+
+
+def test_camera_subset_reads_only_those_cameras_and_round_trips(tmp_path):
+    torch.manual_seed(0)
+    cfg = DecoderConfig(**TINY, pool_grid=2, cameras=[0])
+    model = EventDecoder(cfg).eval()
+    za, zn = _inputs()
+    other_a, other_n = za.clone(), zn.clone()
+    other_a[:, 1], other_n[:, 1] = torch.randn_like(za[:, 1]), torch.randn_like(zn[:, 1])
+    with torch.no_grad():
+        score = model(za, zn)
+        torch.testing.assert_close(model(other_a, other_n), score, rtol=0, atol=0)  # camera 1 unread
+        other_a[:, 0] = torch.randn_like(za[:, 0])  # (a constant shift would vanish in the input LayerNorm)
+        assert not torch.allclose(model(other_a, other_n), score)
+    assert model.camera_emb.shape[1] == 1 and "camera_index" not in model.state_dict()
+    save_decoder(model, cfg, tmp_path / "d")
+    loaded, loaded_cfg, _ = load_decoder(tmp_path / "d")
+    assert loaded_cfg.cameras == [0]
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(za, zn), score)
 
 
 def test_wrong_input_shape_is_refused():
