@@ -67,6 +67,11 @@ class BuildEventsConfig:
         seed: Base seed of the flow noise; anchor j of episode e uses ``anchor_seed(seed, e, j)``.
         noise_scale: Scale of that flow noise (``PolicyHandle.noise_scale``): label with the sampler the
             deployment runs (1 = pi05's standard normal; 0 = the deterministic flow from zero noise).
+        label_dims: Names of the action dims (the dataset's ``features.action.names``) the label's
+            prefix MSE averages over; empty = all of them, Algorithm 1 as written. The embedded
+            world labels ``[x, y]``: its events displace the path in the table's plane, while z and the
+            binary gripper follow the task's phase (descent, grasp, release), whose timing differs
+            between policy and demonstrator in static scenes too (README, "Event labels").
         episodes: Episode indices to label (empty = all).
         conditions: Conditions to label.
         short_episodes: ``skip`` (reported in the manifest) or ``error`` for episodes shorter than H.
@@ -92,6 +97,7 @@ class BuildEventsConfig:
     pool: int = 1
     seed: int = 0
     noise_scale: float = 1.0
+    label_dims: list[str] = field(default_factory=list)
     episodes: list[int] = field(default_factory=list)
     conditions: list[str] = field(default_factory=lambda: ["static", "dynamic"])
     short_episodes: str = "skip"
@@ -189,9 +195,29 @@ def _select_episodes(cfg: BuildEventsConfig, root: Path, ranges: dict[int, tuple
     return [by_index[e] for e in wanted if by_index[e].condition in cfg.conditions]
 
 
-def _literal_chunks(policy, frames, actions, episode: int, cfg: BuildEventsConfig, passes: L.Passes):
+def label_dim_indices(label_dims: Sequence[str], names: Sequence[str] | None, info_path: Path) -> list[int] | None:
+    """The indices of ``label_dims`` among the action's dim names (None = all dims).
+
+    Raises:
+        BuildEventsError: a name is unknown or repeated, or the dataset names no action dims.
+    """
+    if not label_dims:
+        return None
+    if not names:
+        raise BuildEventsError(f"label_dims={list(label_dims)}: {info_path} names no dims for "
+                               f"features.{ACTION}.names (expected a list of dim names)")
+    unknown = [d for d in label_dims if d not in names]
+    if unknown or len(set(label_dims)) != len(label_dims):
+        raise BuildEventsError(f"label_dims={list(label_dims)}: expected distinct names among {info_path} "
+                               f"features.{ACTION}.names = {list(names)}" + (f"; unknown {unknown}" if unknown else ""))
+    return [list(names).index(d) for d in label_dims]
+
+
+def _literal_chunks(policy, frames, actions, episode: int, cfg: BuildEventsConfig, passes: L.Passes,
+                    dims: list[int] | None):
     """The literal algorithm's pairs recast as the fast path's chunks (each frame's first encoding)."""
-    lit = L.label_episode_literal(policy, frames, actions, episode, cfg.seed, cfg.delay_steps, cfg.pool, passes)
+    lit = L.label_episode_literal(policy, frames, actions, episode, cfg.seed, cfg.delay_steps, cfg.pool, passes,
+                                  dims)
     num_k = policy.chunk_size - cfg.delay_steps
     per_frame: dict[int, np.ndarray] = {}
     for j, f, za, zc in zip(lit.anchor_frame, lit.current_frame, lit.z_anchor, lit.z_current, strict=True):
@@ -238,6 +264,9 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     root, ckpt = Path(cfg.dataset_dir), Path(cfg.checkpoint)
     if not (root / "meta" / "info.json").is_file():
         raise BuildEventsError(f"dataset_dir={root}: no meta/info.json (expected a LeRobot v3 dataset)")
+    info_path = root / "meta" / "info.json"
+    action_names = (json.loads(info_path.read_text()).get("features", {}).get(ACTION) or {}).get("names")
+    dims = label_dim_indices(cfg.label_dims, action_names, info_path)  # before anything is written
     policy = _load(cfg, ckpt)
     horizon, num_k = policy.chunk_size, policy.chunk_size - cfg.delay_steps
     if num_k < 1:
@@ -267,6 +296,7 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
         "checkpoint_sha256": fingerprint["checkpoint_sha256"], "dataset_dir": str(root), "base_seed": cfg.seed,
         "seed_rule": SEED_RULE, "noise_scale": float(cfg.noise_scale), "literal": cfg.literal,
         "label_space": "policy.normalize_actions (absolute-action q01/q99 -> [-1, 1])",
+        "label_dims": list(cfg.label_dims) if dims is not None else list(action_names or []),
         "feature_source": "anchor frames: the predict call's own forward (projector output); "
                           "frames T-H+1..T-1: policy.vision_encoder()",
         "config": {k: v for k, v in to_dict(cfg).items() if k not in ("rank", "world_size")},
@@ -294,7 +324,7 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
                 for info in eps:
                     if info.num_frames < horizon:
                         continue
-                    _label_one(policy, dataset, ranges, info, cfg, passes, gw, bar, hook)
+                    _label_one(policy, dataset, ranges, info, cfg, passes, gw, bar, hook, dims)
             if hook:
                 hook("group", g)
     wall = time.perf_counter() - started
@@ -329,16 +359,17 @@ def _episode_row(info, horizon: int) -> dict:
     return row
 
 
-def _label_one(policy, dataset, ranges, info, cfg: BuildEventsConfig, passes, gw, bar, hook) -> None:
+def _label_one(policy, dataset, ranges, info, cfg: BuildEventsConfig, passes, gw, bar, hook,
+               dims: list[int] | None) -> None:
     start, stop = ranges[info.episode_index]
     frames = EpisodeFrames(dataset, start, stop, cache=cfg.literal)
     actions = episode_actions(dataset, start, stop)
     ep = info.episode_index
     if cfg.literal:
-        chunks = _literal_chunks(policy, frames, actions, ep, cfg, passes)
+        chunks = _literal_chunks(policy, frames, actions, ep, cfg, passes, dims)
     else:
         chunks = L.label_episode(policy, frames, actions, ep, cfg.seed, cfg.delay_steps, cfg.batch_size, cfg.pool,
-                                 passes)
+                                 passes, dims)
     for chunk in chunks:
         gw.write_features(feature_table(ep, chunk.frames, policy.cameras, chunk.features))
         if chunk.scores is not None:

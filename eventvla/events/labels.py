@@ -2,7 +2,7 @@
 
 Indices (``../shared/notes/method.md``, 0-based here): anchors j = 0 .. T - H; for k = 1 .. H - d
 the pair (z_j, z_{j+k}) gets e_{j,j+k} = MSE(A_j[:k], Â_j[:k]), the mean over the first k actions
-and all action dims, in the policy's normalised action space, where A_j = a_j .. a_{j+H-1} are the
+and all action dims (or the configured subset, ``dims``), in the policy's normalised action space, where A_j = a_j .. a_{j+H-1} are the
 demonstrated actions and Â_j the policy's chunk predicted from frame j with the flow noise seeded
 by (base_seed, episode, j).
 
@@ -92,18 +92,21 @@ def demo_chunks(actions: np.ndarray, chunk_size: int) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(windows, -1, 1))
 
 
-def prefix_mse(demo: np.ndarray, pred: np.ndarray, num_k: int) -> np.ndarray:
+def prefix_mse(demo: np.ndarray, pred: np.ndarray, num_k: int, dims: Sequence[int] | None = None) -> np.ndarray:
     """All prefix MSEs from one cumulative sum.
 
     Args:
         demo: (n, H, D) demonstrated chunks (normalised).
         pred: (n, H, D) predicted chunks (normalised).
         num_k: H - d; prefixes k = 1 .. num_k.
+        dims: The action dims the mean runs over (None = all D, Algorithm 1 as written).
 
     Returns:
-        (n, num_k) float64; entry [i, k-1] = mean((demo[i, :k] - pred[i, :k]) ** 2).
+        (n, num_k) float64; entry [i, k-1] = mean((demo[i, :k, dims] - pred[i, :k, dims]) ** 2).
     """
     err = (np.asarray(demo, dtype=np.float64) - np.asarray(pred, dtype=np.float64)) ** 2
+    if dims is not None:
+        err = err[..., list(dims)]
     per_step = err.mean(axis=-1)[:, :num_k]
     return np.cumsum(per_step, axis=1) / np.arange(1, num_k + 1)
 
@@ -181,7 +184,7 @@ def predict(policy: Policy, frames: list[dict], seeds: list[int], passes: Passes
 
 def label_episode(policy: Policy, frames: Sequence[dict], actions: np.ndarray, episode: int, base_seed: int,
                   delay_steps: int, batch_size: int = 16, pool: int = 1,
-                  passes: Passes | None = None) -> Iterator[EpisodeChunk]:
+                  passes: Passes | None = None, dims: Sequence[int] | None = None) -> Iterator[EpisodeChunk]:
     """The fast path over one episode (see the module docstring).
 
     Args:
@@ -194,6 +197,7 @@ def label_episode(policy: Policy, frames: Sequence[dict], actions: np.ndarray, e
         batch_size: Anchors per policy call (and frames per encoder call for the tail).
         pool: Token-grid pooling factor applied to every frame's features.
         passes: Counters to update.
+        dims: Action dims the label's MSE averages over (None = all; :func:`prefix_mse`).
 
     Yields:
         Chunks covering frames 0 .. T-1 once each, in order; anchor chunks carry their labels.
@@ -214,7 +218,7 @@ def label_episode(policy: Policy, frames: Sequence[dict], actions: np.ndarray, e
         js = np.arange(start, min(start + batch_size, n_anchor))
         pred, feats = predict(policy, [frames[j] for j in js], [anchor_seed(base_seed, episode, int(j)) for j in js],
                               passes)
-        yield EpisodeChunk(js, pool_tokens(feats, pool), js, prefix_mse(demo[js], pred, num_k))
+        yield EpisodeChunk(js, pool_tokens(feats, pool), js, prefix_mse(demo[js], pred, num_k, dims))
     encoder = CountingEncoder(policy, passes)
     for start in range(n_anchor, num_frames, batch_size):
         fs = np.arange(start, min(start + batch_size, num_frames))
@@ -236,19 +240,21 @@ class LiteralPairs:
 
 def label_episode_literal(policy: Policy, frames: Sequence[dict], actions: np.ndarray, episode: int,
                           base_seed: int, delay_steps: int, pool: int = 1,
-                          passes: Passes | None = None) -> LiteralPairs:
+                          passes: Passes | None = None, dims: Sequence[int] | None = None) -> LiteralPairs:
     """Algorithm 1 as written, for checking the fast path.
 
     Per anchor j: Â_j from a batch-1 policy call with the same seeded noise; z_anchor =
     E_vis(I_j); then for every k a fresh z_{j+k} = E_vis(I_{j+k}) (the H - d frames of one anchor
     go through the encoder as one batch: the same encodings, fewer calls) and
-    e = mean((A_j[:k] - Â_j[:k]) ** 2) computed on the slice, no cumulative sum.
+    e = mean((A_j[:k] - Â_j[:k]) ** 2) computed on the slice, no cumulative sum (over the action
+    dims ``dims``, None = all).
     """
     passes = passes if passes is not None else Passes()
     horizon, num_k = policy.chunk_size, policy.chunk_size - delay_steps
     if len(frames) < horizon:
         raise ValueError(f"episode {episode}: {len(frames)} frames, shorter than the chunk size {horizon}")
     encoder = CountingEncoder(policy, passes)
+    cols = slice(None) if dims is None else list(dims)
     rows: dict[str, list] = {n: [] for n in ("anchor_frame", "current_frame", "k", "score", "z_anchor", "z_current")}
     for j in range(num_anchors(len(frames), horizon)):
         demo_j = normalized(policy, np.asarray(actions)[j:j + horizon])
@@ -260,7 +266,7 @@ def label_episode_literal(policy: Policy, frames: Sequence[dict], actions: np.nd
             rows["anchor_frame"].append(j)
             rows["current_frame"].append(j + k)
             rows["k"].append(k)
-            rows["score"].append(float(np.mean((demo_j[:k] - pred_j[0, :k]) ** 2)))
+            rows["score"].append(float(np.mean((demo_j[:k, cols] - pred_j[0][:k, cols]) ** 2)))
             rows["z_anchor"].append(z_anchor)
             rows["z_current"].append(z_now[k - 1])
     return LiteralPairs(**{n: np.asarray(v) for n, v in rows.items()})

@@ -100,6 +100,26 @@ def test_noise_scale_zero_labels_the_deterministic_flow(reference, tiny_dataset,
         build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "c", noise_scale=-0.5))
 
 
+def test_label_dims_average_the_named_action_dims_only(reference, tiny_dataset, tiny_checkpoint, tmp_path):
+    out, manifest = reference
+    assert manifest["label_dims"] == ["x", "y", "z", "gripper"]  # the default: every dim (Algorithm 1)
+    scores = {}
+    for dims in (["x"], ["y"], ["y", "x"]):
+        name = "".join(dims)
+        m = build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / name, episodes=[0], label_dims=dims))
+        assert m["label_dims"] == dims
+        scores[name] = EventStore(tmp_path / name).pairs([0])["score"].to_numpy()
+    # Same chunks (same seed), so the two-dim label is the mean of the one-dim labels, and differs from all dims.
+    np.testing.assert_allclose(scores["yx"], (scores["x"] + scores["y"]) / 2, rtol=1e-5)
+    every = EventStore(out).pairs([0])["score"].to_numpy()
+    assert scores["yx"].shape == every.shape and not np.allclose(scores["yx"], every)
+    for bad, why in ((["q"], "unknown ['q']"), (["x", "x"], "expected distinct names")):
+        with pytest.raises(BuildEventsError) as err:
+            build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "bad", label_dims=bad))
+        assert why in str(err.value) and "info.json features.action.names" in str(err.value)
+        assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
 def test_interrupted_build_resumes_to_the_uninterrupted_result(reference, tiny_dataset, tiny_checkpoint, tmp_path):
     out, ref_manifest = reference
     calls = []

@@ -29,6 +29,11 @@ def test_prefix_mse_equals_the_explicit_mean_of_every_prefix():
     demo1 = np.zeros((1, 4, 2))
     demo1[0, 0, 0] = 1.0
     np.testing.assert_allclose(L.prefix_mse(demo1, np.zeros((1, 4, 2)), 3), [[0.5, 0.25, 1 / 6]])
+    # A subset of the action dims: the mean runs over those dims only.
+    np.testing.assert_allclose(L.prefix_mse(demo1, np.zeros((1, 4, 2)), 3, dims=[1]), [[0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(L.prefix_mse(demo1, np.zeros((1, 4, 2)), 3, dims=[0]), [[1.0, 0.5, 1 / 3]])
+    np.testing.assert_allclose(L.prefix_mse(demo, pred, 7, dims=[0, 2]),
+                               (L.prefix_mse(demo, pred, 7, dims=[0]) + L.prefix_mse(demo, pred, 7, dims=[2])) / 2)
 
 
 def test_demo_chunks_index_the_actions_of_each_anchor():
@@ -69,13 +74,14 @@ def episode(tiny_dataset, tiny_checkpoint):
     return load_policy(tiny_checkpoint), EpisodeFrames(ds, start, stop, cache=True), episode_actions(ds, start, stop)
 
 
-@pytest.mark.parametrize("pool", [1, 2])
-def test_fast_path_equals_literal_algorithm(episode, pool):
+@pytest.mark.parametrize(("pool", "dims"), [(1, None), (2, [0, 2])])
+def test_fast_path_equals_literal_algorithm(episode, pool, dims):
     policy, frames, actions = episode
     horizon, num_k = policy.chunk_size, policy.chunk_size - D
     fast_passes, lit_passes = L.Passes(), L.Passes()
-    chunks = list(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=3, pool=pool, passes=fast_passes))
-    lit = L.label_episode_literal(policy, frames, actions, 1, 7, D, pool=pool, passes=lit_passes)
+    chunks = list(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=3, pool=pool, passes=fast_passes,
+                                  dims=dims))
+    lit = L.label_episode_literal(policy, frames, actions, 1, 7, D, pool=pool, passes=lit_passes, dims=dims)
     n_anchor = LENGTHS[1] - horizon + 1
     assert len(lit.score) == n_anchor * num_k
     scores = np.concatenate([c.scores for c in chunks if c.scores is not None])
