@@ -1,11 +1,11 @@
-# The embedded demo: 20 static + 40 dynamic demos per task, a 400-episode base corpus, the tiny pi05.
+# The embedded demo: 20 static + 80 dynamic demos per task, a 400-episode base corpus, the tiny pi05.
 # Each array holds Hydra overrides for one stage (paths are set by pipelines/embedded.sh).
 BASE_RECORD=(sim_preset=base_corpus)
 RECORD=(sim_preset=default)
 IMPORT=(use_videos=false)  # PNG frames: training decodes them far faster than AV1 video on a CPU
 TRAIN_BASE=()  # conf/train_base.yaml: 10000 steps on the DART base corpus
 FINETUNE=(steps=600 checkpoint_every=200)
-EVENTS=(batch_size=32)
+EVENTS=(batch_size=32 "label_dims=[x,y]")  # the label on the table-plane path: see README "Event labels"
 DECODER=(steps=2000)
 CALIBRATE=()
 BENCHMARK=(trials=20 video.enabled=true video.trials=1)  # one rollout video per method and setting

@@ -4,7 +4,7 @@ RECORD=(episodes.static=2 episodes.dynamic=2 image_size=64 workers=1 time_limit_
 IMPORT=(use_videos=false workers=1)
 TRAIN_BASE=(steps=20 batch_size=8 checkpoint_every=10)
 FINETUNE=(steps=10 batch_size=8 checkpoint_every=5)
-EVENTS=(batch_size=16)
+EVENTS=(batch_size=16 "label_dims=[x,y]")
 DECODER=(steps=30 eval_every=15 checkpoint_every=15 decoder.d_model=32 decoder.n_layers=1 batch_size=64)
 CALIBRATE=()
 BENCHMARK=(trials=1 "methods=[sync,gap5,event]" "settings=[dynamic_obstacle]" time_limit_s=4 workers=1)
