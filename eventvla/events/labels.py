@@ -2,9 +2,9 @@
 
 Indices (``../shared/notes/method.md``, 0-based here): anchors j = 0 .. T - H; for k = 1 .. H - d
 the pair (z_j, z_{j+k}) gets e_{j,j+k} = MSE(A_j[:k], Â_j[:k]), the mean over the first k actions
-and all action dims (or the configured subset, ``dims``), in the policy's normalised action space, where A_j = a_j .. a_{j+H-1} are the
-demonstrated actions and Â_j the policy's chunk predicted from frame j with the flow noise seeded
-by (base_seed, episode, j).
+and all action dims (or the subset ``dims``, build-events' ``label_dims``), in the policy's normalised
+action space, where A_j = a_j .. a_{j+H-1} are the demonstrated actions and Â_j the policy's chunk
+predicted from frame j with the flow noise seeded by (base_seed, episode, j).
 
 * Fast path (:func:`label_episode`): one batched policy call per anchor, whose forward also yields
   the anchor frame's vision features; all H - d prefix MSEs of an anchor from one cumulative sum;
