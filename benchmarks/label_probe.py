@@ -36,7 +36,7 @@ def main() -> None:
     from eventvla.events.build import EpisodeFrames, episode_actions, episode_ranges
     from eventvla.events.metrics import auroc
     from eventvla.events.shards import EventStore
-    from eventvla.events.train import event_pair_mask
+    from eventvla.events.train import event_pair_mask, load_pairs
     from eventvla.keys import ACTION
     from eventvla.lerobot_datasets import lerobot_dataset
     from eventvla.policy.adapter import load_policy
@@ -50,28 +50,25 @@ def main() -> None:
     dataset = lerobot_dataset(man["config"]["repo_id"], root=man["dataset_dir"])
     names = list(dataset.meta.features[ACTION]["names"])
     horizon, num_k = policy.chunk_size, policy.chunk_size - int(man["delay_steps"])
-    ranges, infos = episode_ranges(dataset), {int(e["episode_index"]): e for e in store.episodes}
-    cols: dict[str, list] = {n: [] for n in ("episode_index", "anchor_frame", "current_frame", "task", "condition")}
-    errors = []  # (pairs, num_dims) prefix MSE per single dim
+    ranges = episode_ranges(dataset)
+    # The stored pairs of those anchors (index columns only), and per episode the per-dim prefix MSE
+    # of each kept anchor: (anchors, H - d, dims), row i = anchor i * stride.
+    pairs = load_pairs(store, meta["split"]["val"], args.anchor_stride)
+    per_episode: dict[int, np.ndarray] = {}
     for ep in tqdm(meta["split"]["val"], desc="episodes"):
         start, stop = ranges[ep]
         frames, actions = EpisodeFrames(dataset, start, stop), episode_actions(dataset, start, stop)
         demo = L.normalized(policy, L.demo_chunks(actions, horizon))
         anchors = np.arange(0, L.num_anchors(stop - start, horizon), args.anchor_stride)
+        parts = []
         for s in range(0, len(anchors), 16):
             js = anchors[s:s + 16]
             seeds = [L.anchor_seed(int(man["base_seed"]), ep, int(j)) for j in js]
             pred, _ = L.predict(policy, [frames[int(j)] for j in js], seeds, L.Passes())
-            per_dim = np.stack([L.prefix_mse(demo[js], pred, num_k, [d]) for d in range(len(names))], axis=-1)
-            errors.append(per_dim.reshape(-1, len(names)))
-            k = np.tile(np.arange(1, num_k + 1), len(js))
-            cols["episode_index"].append(np.full(len(k), ep))
-            cols["anchor_frame"].append(np.repeat(js, num_k))
-            cols["current_frame"].append(np.repeat(js, num_k) + k)
-            cols["task"].append(np.full(len(k), infos[ep]["task"], dtype=object))
-            cols["condition"].append(np.full(len(k), infos[ep]["condition"], dtype=object))
-    pairs = {n: np.concatenate(v) for n, v in cols.items()}
-    err = np.concatenate(errors)
+            parts.append(np.stack([L.prefix_mse(demo[js], pred, num_k, [d]) for d in range(len(names))], axis=-1))
+        per_episode[ep] = np.concatenate(parts)
+    err = np.stack([per_episode[int(e)][int(a) // args.anchor_stride, int(k) - 1]
+                    for e, a, k in zip(pairs["episode_index"], pairs["anchor_frame"], pairs["k"], strict=True)])
     positives = event_pair_mask(pairs, store.episodes, meta["reaction_delay_frames"])
     static = pairs["condition"] == "static"
     subsets = {d: [d] for d in names} | {"all": names} | {s: s.split(",") for s in args.subset}

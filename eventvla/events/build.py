@@ -262,9 +262,9 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     if not cfg.noise_scale >= 0:
         raise BuildEventsError(f"noise_scale={cfg.noise_scale}: expected >= 0")
     root, ckpt = Path(cfg.dataset_dir), Path(cfg.checkpoint)
-    if not (root / "meta" / "info.json").is_file():
-        raise BuildEventsError(f"dataset_dir={root}: no meta/info.json (expected a LeRobot v3 dataset)")
     info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        raise BuildEventsError(f"dataset_dir={root}: no meta/info.json (expected a LeRobot v3 dataset)")
     action_names = (json.loads(info_path.read_text()).get("features", {}).get(ACTION) or {}).get("names")
     dims = label_dim_indices(cfg.label_dims, action_names, info_path)  # before anything is written
     policy = _load(cfg, ckpt)
