@@ -565,7 +565,7 @@ def build_policy(pcfg: PolicyConfig, features: dict[str, Any], stats: dict | Non
     if pcfg.pretrained_dir and not meta_device:
         _load_pretrained_pi05(policy, Path(pcfg.pretrained_dir))
     tokenizer = Path(pcfg.tokenizer_dir) if pcfg.tokenizer_dir else None
-    if tokenizer is None and spec.name == "tiny":
+    if tokenizer is None and not spec.stock:  # the CPU-sized variants share the shipped tokenizer
         tokenizer = shipped_tokenizer_dir()
     if tokenizer is not None and not (tokenizer / "tokenizer_config.json").is_file():
         raise PolicyCheckpointError(f"policy.tokenizer_dir={tokenizer}: no tokenizer_config.json there "

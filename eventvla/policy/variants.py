@@ -96,6 +96,14 @@ VARIANTS: dict[str, VariantSpec] = {
         vision=VisionSizes(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4),
         vocab_size=1024,
     ),
+    # ``tiny`` with every width doubled (~1.1 M parameters): the next point of success against size.
+    "small": VariantSpec(
+        name="small",
+        vlm=GemmaSizes(width=128, depth=2, mlp_dim=256, head_dim=16),
+        expert=GemmaSizes(width=64, depth=2, mlp_dim=128, head_dim=16),
+        vision=VisionSizes(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4),
+        vocab_size=1024,
+    ),
     # lerobot's stock pi05 (openpi gemma_2b / gemma_300m, SigLIP so400m/14, PaliGemma vocabulary).
     "pi05": VariantSpec(
         name="pi05",

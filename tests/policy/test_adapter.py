@@ -154,3 +154,27 @@ def test_shipped_tokenizer_is_the_deterministic_build_and_fits_the_vocabulary(tm
     tok = AutoTokenizer.from_pretrained(str(shipped))
     ids = tok("Task: put the red cube on the moving plate, State: 0 255 17 -1;\nAction: ")["input_ids"]
     assert max(ids) < len(tok) < get_variant("tiny").vocab_size
+
+
+def test_small_variant_doubles_the_widths_and_round_trips(tmp_path):
+    """``small``: tiny's architecture with every width doubled, the shipped tokenizer, saved and loaded
+    with its own sizes."""
+    from policy_helpers import FEATURES, synthetic_stats
+
+    from eventvla.policy.adapter import build_policy
+    from eventvla.policy.variants import PolicyConfig, get_variant
+
+    tiny, small = get_variant("tiny"), get_variant("small")
+    assert (small.vlm.width, small.expert.width, small.vision.hidden_size) == (
+        2 * tiny.vlm.width, 2 * tiny.expert.width, 2 * tiny.vision.hidden_size)
+    small.validate()
+    p = build_policy(PolicyConfig(variant="small", device="cpu"), FEATURES, synthetic_stats(), seed=0)
+    assert p.tokenizer_dir is not None and 1_000_000 < p.num_parameters() < 3_000_000
+    out = p.predict_chunk(p.make_batch(frames(2)), p.flow_noise([1, 2]))
+    assert out.actions.shape == (2, 50, 4) and out.features.shape == (2, 2, 16, 128)
+    save_policy(p, tmp_path / "ckpt")
+    back = load_policy(tmp_path / "ckpt", expect_variant="small", device="cpu")
+    again = back.predict_chunk(back.make_batch(frames(2)), back.flow_noise([1, 2]))
+    assert torch.equal(out.actions, again.actions)
+    with pytest.raises(PolicyCheckpointError, match="variant is 'small', expected 'tiny'"):
+        load_policy(tmp_path / "ckpt", expect_variant="tiny")
