@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
                        + (f" ({summary['realtime_factor']:.1f}x real time)" if summary["realtime_factor"] else ""))
             for task, conds in summary["success"].items():
                 for cond, cell in conds.items():
-                    typer.echo(f"  {task:14s} {cond:8s} success {cell['success']}/{cell['episodes']}")
+                    typer.echo(f"  {task:14s} {cond:12s} success {cell['success']}/{cell['episodes']}")
             typer.echo(f"summary: {Path(cfg.output_dir) / 'record_summary.json'}")
 
         execute("sim_record", RecordConfig, report, overrides, print_config,

@@ -34,10 +34,24 @@ FORMATS = ("mcap", "bag", "both")
 
 @dataclass(frozen=True)
 class EpisodeCounts:
-    """Episodes per task and condition."""
+    """Episodes per task and condition.
+
+    Attributes:
+        static: Static episodes per task.
+        dynamic: Dynamic episodes per task.
+        static_clear: More static ``pick_place`` episodes, with the hand parked beside the table (a clear
+            path: the scene a dynamic episode starts in, which the static ones never show).
+        static_transport: More static ``pick_place`` episodes that start with the cube held partway to
+            the plate and the hand standing ahead (the state a dynamic episode is in after the hand
+            moved into the path).
+        Both are recorded after the static ones (seeds continue: clear, then transport) into the same
+        folder; their ``/episode/info`` names the scene (``"static_scene": "clear"|"transport"``).
+    """
 
     static: int = 20
     dynamic: int = 40
+    static_clear: int = 0
+    static_transport: int = 0
 
 
 @dataclass(frozen=True)
@@ -106,6 +120,7 @@ class Job:
     seed: int
     episode: int
     stem: str  # output path without extension
+    static_scene: str = "standing"
 
 
 def _choices(value: str, allowed: tuple[str, ...], key: str) -> tuple[str, ...]:
@@ -125,7 +140,9 @@ def validate(cfg: RecordConfig) -> None:
               ("image_size", 16 <= cfg.image_size <= 1024, "16..1024"),
               ("jpeg_quality", 1 <= cfg.jpeg_quality <= 100, "1..100"),
               ("workers", cfg.workers >= 1, ">= 1"),
-              ("episodes", min(cfg.episodes.static, cfg.episodes.dynamic) >= 0, ">= 0 per condition"),
+              ("episodes", min(cfg.episodes.static, cfg.episodes.dynamic, cfg.episodes.static_clear,
+                               cfg.episodes.static_transport) >= 0,
+               ">= 0 per condition"),
               ("start_method", cfg.start_method in ("spawn", "forkserver"), "spawn or forkserver"),
               ("reaction_delay_s", cfg.reaction_delay_s >= 0, ">= 0"),
               ("dart.sigma_m", 0 <= cfg.dart.sigma_m <= 0.05, "0..0.05 m"),
@@ -147,10 +164,13 @@ def jobs(cfg: RecordConfig) -> list[Job]:
     out = []
     for task in _choices(cfg.task, TASKS, "task"):
         for condition in _choices(cfg.condition, CONDITIONS, "condition"):
-            for i in range(getattr(cfg.episodes, condition)):
+            scenes = ["standing"] * getattr(cfg.episodes, condition)
+            if (task, condition) == ("pick_place", "static"):
+                scenes += ["clear"] * cfg.episodes.static_clear + ["transport"] * cfg.episodes.static_transport
+            for i, scene in enumerate(scenes):
                 seed = cfg.seed + i
                 stem = str(Path(cfg.output_dir) / task / condition / f"ep{seed:06d}")
-                out.append(Job(task, condition, seed, i, stem))
+                out.append(Job(task, condition, seed, i, stem, static_scene=scene))
     return out
 
 
@@ -175,10 +195,11 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     from eventvla.sim.world import JOINT_NAMES, WorldConfig
 
     wcfg = WorldConfig(task=job.task, condition=job.condition, image_size=cfg.image_size, seed=job.seed,
-                       layout=cfg.layout, time_limit_s=cfg.time_limit_s)
+                       layout=cfg.layout, time_limit_s=cfg.time_limit_s,
+                       static_scene=job.static_scene)
     rng = np.random.default_rng([job.seed, 104729])  # stamp jitter only
     info = {"instruction": "", "task": job.task, "condition": job.condition, "seed": job.seed,
-            "episode": job.episode}
+            "episode": job.episode, **({"static_scene": job.static_scene} if job.static_scene != "standing" else {})}
     msgs: list[Message] = []
 
     def ns(t: float) -> int:
@@ -219,7 +240,7 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
             executed = np.array([*(action[:3] + offset), action[3]], np.float32)
         obs = world.step(executed)
     summary = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
-               "duration_s": round(world.t, 4), "stages": world.stages(), "stage_times": world.stage_times(),
+               "static_scene": job.static_scene, "duration_s": round(world.t, 4), "stages": world.stages(), "stage_times": world.stage_times(),
                "obstacle_contact": world.obstacle_contact,
                "perturbations": [p.to_json() for p in world.perturbations]}
     return msgs, summary
@@ -268,7 +289,8 @@ def _outcome(summary: dict, cfg: RecordConfig) -> dict[str, str]:
 
 def _summary_from_file(job: Job, fmt: str) -> dict:
     """What a skipped episode's MCAP metadata says of its outcome (unknown for bags only)."""
-    base = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode}
+    base = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
+            "static_scene": job.static_scene}
     if fmt == "bag":
         return base
     meta = read_metadata(job.stem + ".mcap").get("eventvla", {})
@@ -296,12 +318,15 @@ def _results(cfg: RecordConfig, todo: list[Job]) -> Iterator[dict]:
 
 
 def success_table(results: list[dict]) -> dict[str, dict[str, dict]]:
-    """Success rate (``full`` stage) per task and condition over the episodes with a known outcome."""
+    """Success rate (``full`` stage) per task and condition over the episodes with a known outcome
+    (the static_clear / static_transport episodes under those names)."""
     table: dict[str, dict[str, dict]] = {}
     for r in results:
         if "stages" not in r:
             continue
-        cell = table.setdefault(r["task"], {}).setdefault(r["condition"], {"episodes": 0, "success": 0})
+        scene = r.get("static_scene", "standing")
+        condition = r["condition"] + ("" if scene == "standing" else f"_{scene}")
+        cell = table.setdefault(r["task"], {}).setdefault(condition, {"episodes": 0, "success": 0})
         cell["episodes"] += 1
         cell["success"] += int(r["stages"]["full"])
     for conds in table.values():

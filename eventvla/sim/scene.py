@@ -12,7 +12,7 @@ Usage:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -37,6 +37,7 @@ TABLE_HALF = (0.45, 0.35)
 TASKS = ("pick_place", "moving_target")
 CONDITIONS = ("static", "dynamic")
 LAYOUTS = ("default", "wide", "scatter")
+STATIC_SCENES = ("standing", "clear", "transport")
 INSTRUCTIONS = {
     "pick_place": "pick up the red cube and place it on the plate",
     "moving_target": "place the red cube on the plate",
@@ -132,7 +133,8 @@ class Layout:
     max_moves: int            # dynamic protocol: most perturbations in the episode
 
 
-def sample_layout(rng: np.random.Generator, task: str, condition: str, layout: str = "default") -> Layout:
+def sample_layout(rng: np.random.Generator, task: str, condition: str, layout: str = "default",
+                  static_scene: str = "standing") -> Layout:
     """Draws one episode's layout.
 
     ``default`` keeps the cube on the left and the plate on the right (the transport region in
@@ -140,13 +142,43 @@ def sample_layout(rng: np.random.Generator, task: str, condition: str, layout: s
     corpus) puts gripper, cube and plate anywhere on the reachable table, so that every direction of
     travel and every gripper-to-plate placement is demonstrated (a plate that slid away leaves the
     gripper in such a placement).
+
+    ``static_scene`` varies a static ``pick_place`` episode (elsewhere it has no effect): ``standing``
+    (the hand stands in the way from the start), ``clear`` (the hand stays parked beside the table: the
+    scene a dynamic episode starts in) or ``transport`` (the episode starts with the cube held at carry
+    height a little along the straight way to the plate and the hand standing ahead on that way, where
+    the dynamic protocol puts it). Every standing-hand draw is made first, so ``clear`` differs from
+    ``standing`` of the same seed only in the hand.
     """
+    if static_scene not in STATIC_SCENES:
+        raise ValueError(f"static_scene {static_scene!r}: expected one of {STATIC_SCENES}")
     if task not in TASKS or condition not in CONDITIONS or layout not in LAYOUTS:
         raise ValueError(f"task {task!r} / condition {condition!r} / layout {layout!r}: expected one of "
                          f"{TASKS} / {CONDITIONS} / {LAYOUTS}")
     if layout == "scatter":
-        return _scatter_layout(rng, task, condition)
-    wide = layout == "wide"
+        drawn = _scatter_layout(rng, task, condition)
+    else:
+        drawn = _default_layout(rng, task, condition, wide=layout == "wide")
+    if task != "pick_place" or condition != "static" or static_scene == "standing":
+        return drawn
+    if static_scene == "clear":
+        return replace(drawn, obstacle_xy=OBSTACLE_PARK[:2].copy())
+    # transport: held at carry height, 0-8 cm along the way; the hand 18-25 cm ahead (half the rest
+    # of the way when the plate is nearer), never on the plate.
+    line = drawn.plate_xy - drawn.cube_xy
+    length = float(np.linalg.norm(line))
+    way = line / length
+    normal = np.array([-way[1], way[0]])
+    along = rng.uniform(0.0, 0.08)
+    start = drawn.cube_xy + along * way
+    ahead = min(rng.uniform(0.18, 0.25), 0.5 * (length - along))
+    hand = start + ahead * way + normal * rng.uniform(-0.01, 0.01)
+    return replace(drawn, cube_xy=start, obstacle_xy=hand, holding=True,
+                   hand_start=np.array([*start, rng.uniform(0.1, 0.13)]))
+
+
+def _default_layout(rng: np.random.Generator, task: str, condition: str, wide: bool) -> Layout:
+    """The ``default`` and ``wide`` layouts (see :func:`sample_layout`)."""
     span = 1.5 if wide else 1.0
     sign = -1.0 if wide and rng.random() < 0.5 else 1.0
     # x ranges keep a transport region of at least 0.28 m between cube and plate.

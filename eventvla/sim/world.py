@@ -33,6 +33,7 @@ from eventvla.sim.scene import (
     PHYSICS_HZ,
     PLATE_HALF_HEIGHT,
     PLATE_RADIUS,
+    STATIC_SCENES,
     SUBSTEPS,
     TASKS,
     WORKSPACE_HIGH,
@@ -58,6 +59,9 @@ class WorldConfig:
         seed: Seeds the layout and the protocol's draws.
         layout: ``default``, ``wide`` (wider ranges, mirrored half of the time) or ``scatter`` (anywhere; the base corpus).
         time_limit_s: ``done`` turns true at this sim time at the latest.
+        static_scene: A static ``pick_place`` episode's scene: ``standing`` (the hand in the way),
+            ``clear`` (the hand parked) or ``transport`` (starts holding the cube, the hand ahead); no
+            effect elsewhere (see :func:`~eventvla.sim.scene.sample_layout`).
         settle_s: ``done`` turns true this long after every stage succeeded.
         render: Render the cameras (off for physics-only rollouts and tests).
     """
@@ -68,12 +72,14 @@ class WorldConfig:
     seed: int = 0
     layout: str = "default"
     time_limit_s: float = 12.0
+    static_scene: str = "standing"
     settle_s: float = 0.3
     render: bool = True
 
     def __post_init__(self):
         for name, value, allowed in (("task", self.task, TASKS), ("condition", self.condition, CONDITIONS),
-                                     ("layout", self.layout, LAYOUTS)):
+                                     ("layout", self.layout, LAYOUTS),
+                                     ("static_scene", self.static_scene, STATIC_SCENES)):
             if value not in allowed:
                 raise ValueError(f"WorldConfig.{name}={value!r}: expected one of {allowed}")
         if not 16 <= self.image_size <= 1024:
@@ -157,7 +163,8 @@ class World:
             self.instruction = INSTRUCTIONS[cfg.task]
         mj, m, d = self._mj, self.model, self.data
         rng = np.random.default_rng([self.cfg.seed, TASKS.index(self.cfg.task), CONDITIONS.index(self.cfg.condition)])
-        self.layout = layout = sample_layout(rng, self.cfg.task, self.cfg.condition, self.cfg.layout)
+        self.layout = layout = sample_layout(rng, self.cfg.task, self.cfg.condition, self.cfg.layout,
+                                                  self.cfg.static_scene)
         mj.mj_resetData(m, d)
         hand = layout.hand_start
         d.qpos[self._qadr[:3]] = hand

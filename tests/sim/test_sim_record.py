@@ -159,3 +159,41 @@ def test_dart_recording_logs_the_clean_command_and_the_offset_on_its_own_topic(t
     np.testing.assert_array_equal(cmd["c"], cmd["d"])  # the labels stay the operator's
     joints = {k: np.array([m.position for _, m in v["/joint_states"]])[:60] for k, v in (("c", clean), ("d", dart))}
     assert np.abs(joints["c"][:, :3] - joints["d"][:, :3]).max() > 0.002  # the robot was pushed off the path
+
+
+def test_static_scene_episodes_follow_the_static_ones(tmp_path):
+    """episodes.static_clear / static_transport: more static pick_place episodes (seeds continue) whose
+    info names the scene; clear = the standing-hand layout of that seed with the hand parked; transport
+    starts holding the cube with the hand standing ahead on the way to the plate."""
+    from eventvla.sim.scene import OBSTACLE_PARK, sample_layout
+
+    cfg = _cfg(tmp_path, task="all", condition="static", format="mcap", time_limit_s=4.0,
+               episodes=EpisodeCounts(1, 0, static_clear=1, static_transport=1))
+    listed = [(j.task, j.seed, j.static_scene) for j in jobs(cfg)]
+    assert listed == [("pick_place", 0, "standing"), ("pick_place", 1, "clear"), ("pick_place", 2, "transport"),
+                      ("moving_target", 0, "standing")]
+    summary = record(cfg)
+    cells = summary["success"]["pick_place"]
+    assert {k: v["episodes"] for k, v in cells.items()} == {"static": 1, "static_clear": 1, "static_transport": 1}
+    assert cells["static_transport"]["success"] == 1  # held, around the hand, placed within the 4 s
+    info = [json.loads(_read_any(tmp_path / "logs" / "pick_place" / "static" / f"ep00000{i}.mcap")[1]
+                       ["/episode/info"][0][1].data) for i in range(3)]
+    assert "static_scene" not in info[0]  # standing-hand logs stay as they were
+    assert (info[1]["static_scene"], info[2]["static_scene"]) == ("clear", "transport")
+    for seed in (0, 1, 7):
+        def draw(scene, seed=seed):
+            return sample_layout(np.random.default_rng([seed, 0, 0]), "pick_place", "static", static_scene=scene)
+        standing, clear, transport = draw("standing"), draw("clear"), draw("transport")
+        assert np.linalg.norm(standing.obstacle_xy - OBSTACLE_PARK[:2]) > 0.1 and not standing.holding
+        np.testing.assert_array_equal(clear.obstacle_xy, OBSTACLE_PARK[:2])
+        for field in ("cube_xy", "plate_xy", "hand_start"):
+            np.testing.assert_array_equal(getattr(standing, field), getattr(clear, field))
+        way = transport.plate_xy - transport.cube_xy
+        ahead = transport.obstacle_xy - transport.cube_xy
+        assert transport.holding and np.allclose(transport.hand_start[:2], transport.cube_xy)
+        assert 0.1 <= transport.hand_start[2] <= 0.13 and 0.1 < np.linalg.norm(ahead) < np.linalg.norm(way)
+        assert ahead @ way / np.linalg.norm(way) / np.linalg.norm(ahead) > 0.99  # on the way to the plate
+    with pytest.raises(ValueError, match="episodes"):
+        validate(_cfg(tmp_path, episodes=EpisodeCounts(1, 0, static_transport=-1)))
+    with pytest.raises(ValueError, match="static_scene"):
+        sample_layout(np.random.default_rng(0), "pick_place", "static", static_scene="moving")
