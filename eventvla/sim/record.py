@@ -195,11 +195,12 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     from eventvla.sim.world import JOINT_NAMES, WorldConfig
 
     wcfg = WorldConfig(task=job.task, condition=job.condition, image_size=cfg.image_size, seed=job.seed,
-                       layout=cfg.layout, time_limit_s=cfg.time_limit_s,
-                       static_scene=job.static_scene)
+                       layout=cfg.layout, time_limit_s=cfg.time_limit_s, static_scene=job.static_scene)
     rng = np.random.default_rng([job.seed, 104729])  # stamp jitter only
     info = {"instruction": "", "task": job.task, "condition": job.condition, "seed": job.seed,
-            "episode": job.episode, **({"static_scene": job.static_scene} if job.static_scene != "standing" else {})}
+            "episode": job.episode}
+    if job.static_scene != "standing":  # standing-hand logs keep the info they always had
+        info["static_scene"] = job.static_scene
     msgs: list[Message] = []
 
     def ns(t: float) -> int:
@@ -240,7 +241,8 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
             executed = np.array([*(action[:3] + offset), action[3]], np.float32)
         obs = world.step(executed)
     summary = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
-               "static_scene": job.static_scene, "duration_s": round(world.t, 4), "stages": world.stages(), "stage_times": world.stage_times(),
+               "static_scene": job.static_scene, "duration_s": round(world.t, 4), "stages": world.stages(),
+               "stage_times": world.stage_times(),
                "obstacle_contact": world.obstacle_contact,
                "perturbations": [p.to_json() for p in world.perturbations]}
     return msgs, summary
