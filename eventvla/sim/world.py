@@ -164,7 +164,7 @@ class World:
         mj, m, d = self._mj, self.model, self.data
         rng = np.random.default_rng([self.cfg.seed, TASKS.index(self.cfg.task), CONDITIONS.index(self.cfg.condition)])
         self.layout = layout = sample_layout(rng, self.cfg.task, self.cfg.condition, self.cfg.layout,
-                                                  self.cfg.static_scene)
+                                             self.cfg.static_scene)
         mj.mj_resetData(m, d)
         hand = layout.hand_start
         d.qpos[self._qadr[:3]] = hand
