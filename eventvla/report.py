@@ -10,10 +10,43 @@ Usage:
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from eventvla.io import atomic_write_text
+from eventvla.io import atomic_write_json, atomic_write_text
+
+
+@dataclass(frozen=True)
+class Targets:
+    """The goals a run is read against (the paper's table in simulation; full-task success rates in 0..1).
+
+    Attributes:
+        stage_minutes_max: Sum of the run's stage wall times (``timings.tsv``), minutes.
+        competence_method: The schedule that shows what the policy can do (re-planning every step).
+        competence_settings: Settings where ``competence_method`` should reach ``competence_min``.
+        competence_min: Full success of ``competence_method`` there.
+        method: The method under test.
+        baselines: ``method`` should reach the best of these in each setting of ``method_min``.
+        method_min: Per setting, the full success ``method`` should reach.
+        auroc_min: Held-out AUROC (post-perturbation vs static pairs) per task (``decoder/metrics.json``).
+        inference_setting: Setting on which ``method``'s inferences per trial are compared...
+        inference_reference: ...with this schedule's...
+        inference_ratio_max: ...as a ratio, at most this.
+    """
+
+    stage_minutes_max: float = 60.0
+    competence_method: str = "gap0"
+    competence_settings: list[str] = field(default_factory=lambda: ["static_obstacle", "moving_target_static"])
+    competence_min: float = 0.8
+    method: str = "event"
+    baselines: list[str] = field(default_factory=lambda: ["sync", "dynamicvla", "rtc", "gap0", "gap5", "gap25",
+                                                          "gap45"])
+    method_min: dict[str, float] = field(default_factory=lambda: {"static_obstacle": 0.7, "dynamic_obstacle": 0.6,
+                                                                  "moving_target": 0.6})
+    auroc_min: float = 0.85
+    inference_setting: str = "static_obstacle"
+    inference_reference: str = "gap45"
+    inference_ratio_max: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -21,10 +54,12 @@ class ReportConfig:
     """Attributes:
     run_dir: The pipeline run directory (layout in data/README.md).
     output: Report path; empty means ``<run_dir>/report.md``.
+    targets: The goals the report's first section reads the run against.
     """
 
     run_dir: str = "runs/default"
     output: str = ""
+    targets: Targets = field(default_factory=Targets)
 
 
 def _json(path: Path) -> dict | list | None:
@@ -91,12 +126,74 @@ def _loss_plot(metrics: list[dict], out: Path, title: str) -> Path | None:
     return save_png(fig, out, dpi=110, tight=False)
 
 
+def _pct(rate: float) -> str:
+    return f"{100 * rate:.0f} %"
+
+
+def check_targets(run: Path | str, targets: Targets) -> list[dict]:
+    """Reads a run against ``targets``: one row per goal with ``target``, ``measured`` and ``met``
+    (``yes``, ``no``, or ``no data`` when the artifact that measures it is missing)."""
+    run = Path(run)
+    rows: list[dict] = []
+
+    def add(target: str, value: float | None, text: str, met: bool) -> None:
+        rows.append({"target": target, "measured": text if value is not None else "-",
+                     "met": ("yes" if met else "no") if value is not None else "no data"})
+
+    timings = (run / "timings.tsv").read_text().splitlines() if (run / "timings.tsv").is_file() else []
+    minutes = sum(float(line.split("\t")[1]) for line in timings if line.count("\t") == 1) / 60 if timings else None
+    add(f"stage time <= {targets.stage_minutes_max:g} min", minutes, f"{minutes:.1f} min" if minutes else "",
+        minutes is not None and minutes <= targets.stage_minutes_max)
+
+    results = _json(run / "benchmark" / "results.json")
+    cells = results.get("cells", {}) if isinstance(results, dict) else {}
+
+    def full(method: str, setting: str) -> float | None:
+        cell = cells.get(method, {}).get(setting)
+        return float(cell["full"]["rate"]) if cell else None
+
+    for setting in targets.competence_settings:
+        rate = full(targets.competence_method, setting)
+        add(f"{targets.competence_method} full success on {setting} >= {_pct(targets.competence_min)}", rate,
+            _pct(rate) if rate is not None else "", rate is not None and rate >= targets.competence_min)
+    for setting, minimum in targets.method_min.items():
+        rate = full(targets.method, setting)
+        add(f"{targets.method} full success on {setting} >= {_pct(minimum)}", rate,
+            _pct(rate) if rate is not None else "", rate is not None and rate >= minimum)
+        others = {b: r for b in targets.baselines if (r := full(b, setting)) is not None}
+        best = max(others, key=others.get) if others else None
+        value = rate if best is not None else None
+        add(f"{targets.method} full success on {setting} >= every baseline", value,
+            f"{_pct(rate)} vs {best} {_pct(others[best])}" if value is not None else "",
+            value is not None and rate >= others[best])
+
+    metrics = _json(run / "decoder" / "metrics.json")
+    per_task = metrics.get("per_task", {}) if isinstance(metrics, dict) else {}
+    for task in sorted(per_task) or ["(any task)"]:
+        auroc = per_task.get(task, {}).get("auroc_event_vs_static")
+        add(f"estimator AUROC on {task} >= {targets.auroc_min:g}", auroc, f"{auroc:.3f}" if auroc else "",
+            auroc is not None and auroc >= targets.auroc_min)
+
+    method = cells.get(targets.method, {}).get(targets.inference_setting)
+    reference = cells.get(targets.inference_reference, {}).get(targets.inference_setting)
+    ratio = method["inferences"] / reference["inferences"] if method and reference and reference["inferences"] else None
+    add(f"{targets.method} inferences on {targets.inference_setting} <= {targets.inference_ratio_max:g}x "
+        f"{targets.inference_reference}'s", ratio,
+        f"{ratio:.2f}x ({method['inferences']:.1f} vs {reference['inferences']:.1f})" if ratio else "",
+        ratio is not None and ratio <= targets.inference_ratio_max)
+    return rows
+
+
 def build_report(cfg: ReportConfig) -> Path:
     """Writes the report of ``cfg.run_dir`` and returns its path."""
     run = Path(cfg.run_dir)
     out = Path(cfg.output) if cfg.output else run / "report.md"
     figs = out.parent / "report"
     parts = [f"# eventvla run report: `{run}`\n"]
+    targets = check_targets(run, cfg.targets)
+    met = sum(r["met"] == "yes" for r in targets)
+    parts.append(f"## Targets ({met} of {len(targets)} met)\n\n" + _table(targets))
+    atomic_write_json(figs / "targets.json", targets)
 
     timings = [dict(zip(("stage", "seconds"), line.split("\t"), strict=False))
                for line in (run / "timings.tsv").read_text().splitlines()] if (run / "timings.tsv").is_file() else []

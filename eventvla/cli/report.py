@@ -18,7 +18,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("report")
     def report(overrides: Overrides = None, print_config: PrintConfig = False) -> None:
-        """Write <run_dir>/report.md: stage timings, import summary, training curves, event-score
+        """Write <run_dir>/report.md: the run against its targets (met or not; targets.* overrides, e.g.
+        targets.competence_min=0.9), stage timings, import summary, training curves, event-score
         distributions with P90, decoder metrics, thresholds, the benchmark table and figures."""
         from eventvla.report import ReportConfig
 

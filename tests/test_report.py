@@ -1,0 +1,69 @@
+"""The report's targets section reads a run's own artifacts against the goals (eventvla.report)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from eventvla.report import ReportConfig, Targets, build_report, check_targets
+
+
+def _cell(full: float, inferences: float = 10.0) -> dict:
+    return {"full": {"rate": full, "success": round(20 * full)}, "inferences": inferences, "trials": 20}
+
+
+def _run(root: Path, event_dynamic: float = 0.65) -> Path:
+    (root / "benchmark").mkdir(parents=True)
+    (root / "decoder").mkdir()
+    (root / "timings.tsv").write_text("record\t60\nbenchmark\t1200\n")
+    cells = {
+        "gap0": {"static_obstacle": _cell(0.85), "moving_target_static": _cell(0.75),
+                 "dynamic_obstacle": _cell(0.5), "moving_target": _cell(0.4)},
+        "gap45": {"static_obstacle": _cell(0.6, inferences=6.0), "dynamic_obstacle": _cell(0.2),
+                  "moving_target": _cell(0.1)},
+        "event": {"static_obstacle": _cell(0.7, inferences=10.0), "dynamic_obstacle": _cell(event_dynamic),
+                  "moving_target": _cell(0.6)},
+    }
+    (root / "benchmark" / "results.json").write_text(json.dumps({"cells": cells}))
+    (root / "decoder" / "metrics.json").write_text(json.dumps(
+        {"per_task": {"pick_place": {"auroc_event_vs_static": 0.9}, "moving_target": {"auroc_event_vs_static": 0.8}}}))
+    return root
+
+
+def test_targets_read_each_goal_from_the_run(tmp_path):
+    rows = {r["target"]: r for r in check_targets(_run(tmp_path), Targets())}
+    assert rows["stage time <= 60 min"] == {"target": "stage time <= 60 min", "measured": "21.0 min", "met": "yes"}
+    assert rows["gap0 full success on static_obstacle >= 80 %"]["met"] == "yes"
+    assert rows["gap0 full success on moving_target_static >= 80 %"]["met"] == "no"
+    # the best baseline per setting is named; event 70 % < gap0 85 % on the static obstacle
+    assert rows["event full success on static_obstacle >= every baseline"] == {
+        "target": "event full success on static_obstacle >= every baseline", "measured": "70 % vs gap0 85 %",
+        "met": "no"}
+    assert rows["event full success on dynamic_obstacle >= every baseline"]["met"] == "yes"
+    assert rows["event full success on moving_target >= 60 %"]["met"] == "yes"
+    assert rows["estimator AUROC on moving_target >= 0.85"]["met"] == "no"
+    assert rows["estimator AUROC on pick_place >= 0.85"]["met"] == "yes"
+    # 10 inferences against gap45's 6: 1.67x > 1.5x
+    assert rows["event inferences on static_obstacle <= 1.5x gap45's"] == {
+        "target": "event inferences on static_obstacle <= 1.5x gap45's", "measured": "1.67x (10.0 vs 6.0)",
+        "met": "no"}
+
+
+def test_targets_follow_the_config_and_say_no_data_without_artifacts(tmp_path):
+    run = _run(tmp_path / "run", event_dynamic=0.55)
+    rows = {r["target"]: r for r in check_targets(run, Targets(method_min={"dynamic_obstacle": 0.5}))}
+    assert rows["event full success on dynamic_obstacle >= 50 %"]["met"] == "yes"
+    assert "event full success on static_obstacle >= 70 %" not in rows
+    empty = check_targets(tmp_path / "empty", Targets())
+    assert empty and all(r["met"] == "no data" and r["measured"] == "-" for r in empty)
+
+
+def test_report_opens_with_the_targets_and_writes_them_as_json(tmp_path):
+    run = _run(tmp_path)
+    out = build_report(ReportConfig(run_dir=str(run)))
+    text = out.read_text()
+    assert text.index("## Targets (") < text.index("## Stage wall times")
+    assert "| event full success on static_obstacle >= every baseline | 70 % vs gap0 85 % | no |" in text
+    rows = json.loads((run / "report" / "targets.json").read_text())
+    met = sum(r["met"] == "yes" for r in rows)
+    assert f"## Targets ({met} of {len(rows)} met)" in text
