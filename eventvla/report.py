@@ -136,14 +136,14 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
     run = Path(run)
     rows: list[dict] = []
 
-    def add(target: str, value: float | None, text: str, met: bool) -> None:
-        rows.append({"target": target, "measured": text if value is not None else "-",
-                     "met": ("yes" if met else "no") if value is not None else "no data"})
+    def add(target: str, measured: str | None, met: bool) -> None:
+        rows.append({"target": target, "measured": "-" if measured is None else measured,
+                     "met": "no data" if measured is None else "yes" if met else "no"})
 
     timings = (run / "timings.tsv").read_text().splitlines() if (run / "timings.tsv").is_file() else []
-    minutes = sum(float(line.split("\t")[1]) for line in timings if line.count("\t") == 1) / 60 if timings else None
-    add(f"stage time <= {targets.stage_minutes_max:g} min", minutes, f"{minutes:.1f} min" if minutes else "",
-        minutes is not None and minutes <= targets.stage_minutes_max)
+    minutes = sum(float(line.split("\t")[1]) for line in timings if line.count("\t") == 1) / 60
+    add(f"stage time <= {targets.stage_minutes_max:g} min", f"{minutes:.1f} min" if timings else None,
+        minutes <= targets.stage_minutes_max)
 
     results = _json(run / "benchmark" / "results.json")
     cells = results.get("cells", {}) if isinstance(results, dict) else {}
@@ -154,32 +154,31 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
 
     for setting in targets.competence_settings:
         rate = full(targets.competence_method, setting)
-        add(f"{targets.competence_method} full success on {setting} >= {_pct(targets.competence_min)}", rate,
-            _pct(rate) if rate is not None else "", rate is not None and rate >= targets.competence_min)
+        add(f"{targets.competence_method} full success on {setting} >= {_pct(targets.competence_min)}",
+            None if rate is None else _pct(rate), rate is not None and rate >= targets.competence_min)
     for setting, minimum in targets.method_min.items():
         rate = full(targets.method, setting)
-        add(f"{targets.method} full success on {setting} >= {_pct(minimum)}", rate,
-            _pct(rate) if rate is not None else "", rate is not None and rate >= minimum)
+        add(f"{targets.method} full success on {setting} >= {_pct(minimum)}", None if rate is None else _pct(rate),
+            rate is not None and rate >= minimum)
         others = {b: r for b in targets.baselines if (r := full(b, setting)) is not None}
-        best = max(others, key=others.get) if others else None
-        value = rate if best is not None else None
-        add(f"{targets.method} full success on {setting} >= every baseline", value,
-            f"{_pct(rate)} vs {best} {_pct(others[best])}" if value is not None else "",
-            value is not None and rate >= others[best])
+        best = max(others, key=others.get) if others and rate is not None else None
+        add(f"{targets.method} full success on {setting} >= every baseline",
+            None if best is None else f"{_pct(rate)} vs {best} {_pct(others[best])}",
+            best is not None and rate >= others[best])
 
     metrics = _json(run / "decoder" / "metrics.json")
     per_task = metrics.get("per_task", {}) if isinstance(metrics, dict) else {}
     for task in sorted(per_task) or ["(any task)"]:
         auroc = per_task.get(task, {}).get("auroc_event_vs_static")
-        add(f"estimator AUROC on {task} >= {targets.auroc_min:g}", auroc, f"{auroc:.3f}" if auroc else "",
+        add(f"estimator AUROC on {task} >= {targets.auroc_min:g}", None if auroc is None else f"{auroc:.3f}",
             auroc is not None and auroc >= targets.auroc_min)
 
-    method = cells.get(targets.method, {}).get(targets.inference_setting)
-    reference = cells.get(targets.inference_reference, {}).get(targets.inference_setting)
-    ratio = method["inferences"] / reference["inferences"] if method and reference and reference["inferences"] else None
+    ours = cells.get(targets.method, {}).get(targets.inference_setting)
+    ref = cells.get(targets.inference_reference, {}).get(targets.inference_setting)
+    ratio = ours["inferences"] / ref["inferences"] if ours and ref and ref["inferences"] else None
     add(f"{targets.method} inferences on {targets.inference_setting} <= {targets.inference_ratio_max:g}x "
-        f"{targets.inference_reference}'s", ratio,
-        f"{ratio:.2f}x ({method['inferences']:.1f} vs {reference['inferences']:.1f})" if ratio else "",
+        f"{targets.inference_reference}'s",
+        None if ratio is None else f"{ratio:.2f}x ({ours['inferences']:.1f} vs {ref['inferences']:.1f})",
         ratio is not None and ratio <= targets.inference_ratio_max)
     return rows
 
