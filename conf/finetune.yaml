@@ -1,6 +1,6 @@
-# eventvla finetune: LoRA on the base checkpoint, static episodes of the dataset only (the sidecar's
-# condition), in the base's normalisation (normalization=auto: the spaces match). The policy group
-# (last) wins over this file.
+# eventvla finetune: LoRA on the base checkpoint, static episodes of the dataset (the sidecar's
+# condition; episodes=... and per task episodes_by_task={task: all} choose others), in the base's
+# normalisation (normalization=auto: the spaces match). The policy group (last) wins over this file.
 defaults:
   - _schema
   - _self_

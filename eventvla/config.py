@@ -60,6 +60,7 @@ def load_config[T](command: str, schema: type[T], overrides: list[str] | tuple[s
         raise ConfigError(f"{path}: its defaults list must start with '{SCHEMA_DEFAULT}' (the dataclass schema)")
     node = OmegaConf.structured(schema)
     _writable(node)  # frozen dataclasses give read-only nodes, which Hydra cannot merge into
+    _open_mappings(node)  # so that key={task: value} may name keys the default lacks, without '+'
     ConfigStore.instance().store(name=SCHEMA_DEFAULT, node=node)
     overrides = [_group_file(o, schema) for o in overrides]
     try:
@@ -121,6 +122,20 @@ def _writable(node: Any) -> None:
         keys = node.keys() if isinstance(node, DictConfig) else range(len(node))
         for key in keys:
             _writable(node._get_node(key))
+
+
+def _open_mappings(node: Any) -> None:
+    """Lifts Hydra's struct lock off mapping-typed fields (``dict[str, X]``), whose keys are data, not
+    schema; dataclass-typed fields keep it, so a misspelt key there is still an error."""
+    from omegaconf import DictConfig, OmegaConf
+
+    for key in node:
+        child = node._get_node(key)
+        if isinstance(child, DictConfig):
+            if OmegaConf.get_type(child) is dict:
+                OmegaConf.set_struct(child, False)
+            else:
+                _open_mappings(child)
 
 
 def _describe(err: Exception) -> str:

@@ -21,6 +21,7 @@ class Schema:
     output_dir: str = "out"
     seed: int = 0
     inner: Inner = field(default_factory=Inner)
+    per_task: dict[str, str] = field(default_factory=dict)
 
 
 @pytest.fixture
@@ -54,6 +55,13 @@ def test_unknown_yaml_key_names_the_key(conf_dir):
 def test_mistyped_value_names_the_key(conf_dir):
     with pytest.raises(config.ConfigError, match="seed"):
         config.load_config("demo", Schema, ["seed=abc"])
+
+
+def test_a_mapping_field_takes_new_keys_while_a_dataclass_field_refuses_them(conf_dir):
+    cfg = config.load_config("demo", Schema, ["per_task={moving_target: all}", "per_task.pick_place=static"])
+    assert cfg.per_task == {"moving_target": "all", "pick_place": "static"}
+    with pytest.raises(config.ConfigError, match="inner.rate"):
+        config.load_config("demo", Schema, ["inner.rate=3"])
 
 
 def test_override_of_a_key_only_the_schema_defines(conf_dir):

@@ -26,18 +26,28 @@ SELECTIONS = ("static", "dynamic", "all")
 #: Keys of a dataset item that the policy uses (the rest, e.g. stamps, stays out of batches).
 
 
-def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple[int, ...] = ()) -> list[int]:
+def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple[int, ...] = (),
+                    by_task: dict[str, str] | None = None) -> list[int]:
     """Episode indices of a condition (``static``, ``dynamic`` or ``all``) from the sidecar.
 
+    ``by_task`` maps a task to the condition its episodes are selected by instead (e.g.
+    ``{"moving_target": "all"}``); tasks it does not name take ``condition``.
+
     Raises:
-        ValueError: unknown condition, or no episode matches.
+        ValueError: unknown condition, a task the dataset does not hold, or no episode matches.
         MissingInputError: the dataset has no ``meta/eventvla_episodes.jsonl``.
     """
-    if condition not in SELECTIONS:
-        raise ValueError(f"episodes={condition!r}: expected one of {SELECTIONS}")
+    by_task = dict(by_task or {})
+    for key, value in [("episodes", condition)] + [(f"episodes_by_task.{t}", c) for t, c in by_task.items()]:
+        if value not in SELECTIONS:
+            raise ValueError(f"{key}={value!r}: expected one of {SELECTIONS}")
     infos = read_episode_infos(root)
-    chosen = sorted(e.episode_index for e in infos
-                    if (condition == "all" or e.condition == condition) and e.episode_index not in set(exclude))
+    unknown = sorted(set(by_task) - {e.task for e in infos})
+    if unknown:
+        raise ValueError(f"{Path(root)}/meta/eventvla_episodes.jsonl: episodes_by_task names {unknown}, "
+                         f"expected tasks of the dataset {sorted({e.task for e in infos})}")
+    chosen = sorted(e.episode_index for e in infos if e.episode_index not in set(exclude)
+                    and by_task.get(e.task, condition) in ("all", e.condition))
     if not chosen:
         raise ValueError(f"{Path(root)}/meta/eventvla_episodes.jsonl: no {condition} episodes "
                          f"(of {len(infos)}) left to train on")

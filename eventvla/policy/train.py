@@ -83,6 +83,8 @@ class TrainConfig:
         output_dir: Run directory: checkpoints/, metrics.jsonl, config.yaml, final/, _SUCCESS.
         init_from: Base policy checkpoint (or run dir) to start from; empty = new weights.
         episodes: Which episodes to train on: ``static``, ``dynamic`` or ``all``.
+        episodes_by_task: Per task, the selection that replaces ``episodes`` for that task's
+            episodes, e.g. ``{moving_target: all}``; empty: ``episodes`` for every task.
         heldout_episodes: The last N selected episodes (by index) are held out for evaluation.
         steps, batch_size: Optimizer steps and per-process batch size.
         checkpoint_every: Checkpoint period in steps; ``keep_checkpoints`` most recent are kept.
@@ -105,6 +107,7 @@ class TrainConfig:
     output_dir: str = "runs/sim/base"
     init_from: str = ""
     episodes: str = "static"
+    episodes_by_task: dict[str, str] = field(default_factory=dict)
     heldout_episodes: int = 0
     steps: int = 3000
     batch_size: int = 32
@@ -173,7 +176,7 @@ def train(cfg: TrainConfig) -> Path:
     seed_everything(cfg.seed + accelerator.process_index)
 
     try:
-        selected = select_episodes(cfg.dataset_dir, cfg.episodes)
+        selected = select_episodes(cfg.dataset_dir, cfg.episodes, by_task=cfg.episodes_by_task)
         tasks = {e.episode_index: e.task for e in read_episode_infos(cfg.dataset_dir)}
         train_eps, heldout = split_heldout(selected, cfg.heldout_episodes, tasks)
         dataset = open_dataset(cfg.dataset_dir, train_eps, cfg.policy.chunk_size, in_memory=cfg.cache_in_memory)
@@ -226,6 +229,7 @@ def train(cfg: TrainConfig) -> Path:
         step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler)
         _truncate_metrics(out / METRICS, step)
     run_info = {"dataset_root": str(Path(cfg.dataset_dir).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
+                "episodes_by_task": dict(cfg.episodes_by_task),
                 "trainable_parameters": sum(p.numel() for p in params),
                 "total_parameters": handle.num_parameters(), "resumed_from_step": step,
                 "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px}}
