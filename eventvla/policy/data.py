@@ -77,6 +77,26 @@ def balanced_order(episodes: list[int], tasks: dict[int, str] | None) -> list[in
     return out
 
 
+def balanced_by_task(dataset, tasks: dict[int, str]):
+    """``dataset`` with each task's frames repeated until every task has as many as the largest (a
+    ``Subset`` of repeated indices, so that shuffled batches sample the tasks equally often).
+
+    Args:
+        dataset: A dataset of :func:`open_dataset` (its ``hf_dataset`` rows are its items, in order).
+        tasks: Episode index -> task.
+    """
+    import torch
+
+    from eventvla.policy.memory import arrow_table, column_array
+
+    rows: dict[str, list[int]] = {}
+    for i, episode in enumerate(column_array(arrow_table(dataset.hf_dataset), "episode_index").tolist()):
+        rows.setdefault(tasks.get(int(episode), ""), []).append(i)
+    most = max(map(len, rows.values()), default=0)
+    index = [i for r in rows.values() for i in r * (most // len(r)) + r[: most % len(r)]]
+    return torch.utils.data.Subset(dataset, sorted(index))
+
+
 def open_dataset(root: Path | str, episodes: list[int] | None, chunk_size: int, with_chunks: bool = True,
                  in_memory: bool = True):
     """A ``LeRobotDataset`` over ``episodes`` whose items carry the H-step action chunk.

@@ -85,6 +85,9 @@ class TrainConfig:
         episodes: Which episodes to train on: ``static``, ``dynamic`` or ``all``.
         episodes_by_task: Per task, the selection that replaces ``episodes`` for that task's
             episodes, e.g. ``{moving_target: all}``; empty: ``episodes`` for every task.
+        balance_tasks: Repeat each task's frames until every task has as many as the largest, so
+            that batches sample the tasks equally often (a task with 20 episodes beside one with
+            100 otherwise gets a sixth of the steps).
         heldout_episodes: The last N selected episodes (by index) are held out for evaluation.
         steps, batch_size: Optimizer steps and per-process batch size.
         checkpoint_every: Checkpoint period in steps; ``keep_checkpoints`` most recent are kept.
@@ -108,6 +111,7 @@ class TrainConfig:
     init_from: str = ""
     episodes: str = "static"
     episodes_by_task: dict[str, str] = field(default_factory=dict)
+    balance_tasks: bool = False
     heldout_episodes: int = 0
     steps: int = 3000
     batch_size: int = 32
@@ -144,6 +148,7 @@ def train(cfg: TrainConfig) -> Path:
     from eventvla.policy import adapter
     from eventvla.policy.augment import ImageAugment
     from eventvla.policy.data import (
+        balanced_by_task,
         batch_for_policy,
         open_dataset,
         policy_stats,
@@ -215,11 +220,12 @@ def train(cfg: TrainConfig) -> Path:
     o = cfg.optim
     optimizer = torch.optim.AdamW(params, lr=o.lr, betas=(o.beta1, o.beta2), eps=o.eps, weight_decay=o.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(o.warmup_steps, cfg.steps, o.final_lr_ratio))
-    loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
+    items = balanced_by_task(dataset, tasks) if cfg.balance_tasks else dataset
+    loader = torch.utils.data.DataLoader(items, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
                                          num_workers=cfg.num_workers,
                                          generator=torch.Generator().manual_seed(cfg.seed))
     if len(loader) == 0:
-        raise TrainError(f"dataset_dir={cfg.dataset_dir}: {len(dataset)} frames < batch_size={cfg.batch_size}")
+        raise TrainError(f"dataset_dir={cfg.dataset_dir}: {len(items)} frames < batch_size={cfg.batch_size}")
     model, optimizer, loader, scheduler = accelerator.prepare(policy, optimizer, loader, scheduler)
     augment = ImageAugment(cfg.augment, seed=cfg.seed + accelerator.process_index)
 
@@ -229,7 +235,8 @@ def train(cfg: TrainConfig) -> Path:
         step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler)
         _truncate_metrics(out / METRICS, step)
     run_info = {"dataset_root": str(Path(cfg.dataset_dir).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
-                "episodes_by_task": dict(cfg.episodes_by_task),
+                "episodes_by_task": dict(cfg.episodes_by_task), "balance_tasks": cfg.balance_tasks,
+                "frames": len(dataset), "frames_per_epoch": len(items),
                 "trainable_parameters": sum(p.numel() for p in params),
                 "total_parameters": handle.num_parameters(), "resumed_from_step": step,
                 "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px}}

@@ -154,6 +154,41 @@ def test_finetune_with_dataset_normalization_replaces_the_base_stats(dataset, tm
     assert (final / "stats.json").read_text() != (base / "final" / "stats.json").read_text()
 
 
+def test_episodes_by_task_and_balance_tasks_choose_what_one_epoch_reads(dataset, tmp_path):
+    import dataclasses
+    import shutil
+
+    from eventvla.episodes import write_episode_infos
+
+    # a copy of the dataset whose sidecar names two tasks: a = episodes 0 1 2 4, b = 3 5 (3 static, 5 dynamic)
+    root = Path(shutil.copytree(dataset, tmp_path / "two_tasks"))
+    infos = [dataclasses.replace(e, task="b" if e.episode_index in (3, 5) else "a") for e in read_episode_infos(root)]
+    write_episode_infos(root, infos)
+    frames = {e.episode_index: e.num_frames for e in infos}
+    final = train(load_config("train_base", TrainConfig, [*FAST, f"dataset_dir={root}", f"output_dir={tmp_path / 'r'}",
+                                                          "steps=1", "checkpoint_every=1", "episodes=all",
+                                                          "episodes_by_task={b: static}", "balance_tasks=true"]))
+    training = json.loads((final / "eventvla.json").read_text())["training"]
+    assert training["train_episodes"] == [0, 1, 2, 3, 4]  # b's dynamic episode 5 left out
+    task_a, task_b = sum(frames[e] for e in (0, 1, 2, 4)), frames[3]
+    assert training["frames"] == task_a + task_b
+    assert training["frames_per_epoch"] == 2 * task_a  # b's frames repeated up to a's count
+
+
+def test_balanced_by_task_repeats_the_smaller_tasks_frames(dataset):
+    from eventvla.policy.data import balanced_by_task, open_dataset
+    from eventvla.policy.memory import arrow_table, column_array
+
+    items = open_dataset(dataset, [0, 1, 2, 3], chunk_size=50)
+    n = {e.episode_index: e.num_frames for e in read_episode_infos(dataset)}
+    balanced = balanced_by_task(items, {0: "a", 1: "a", 2: "a", 3: "b"})
+    a, b = n[0] + n[1] + n[2], n[3]
+    episode = column_array(arrow_table(items.hf_dataset), "episode_index")[balanced.indices]
+    assert (episode == 3).sum() == a and (episode != 3).sum() == a  # task b's one episode, repeated up to a
+    assert sorted(set(balanced.indices)) == list(range(a + b))  # nothing dropped
+    assert int(balanced[len(balanced) - 1]["episode_index"]) == 3  # the items are the dataset's own
+
+
 def test_random_shift_moves_content_and_is_training_only():
     from eventvla.policy.augment import AugmentSettings, ImageAugment, random_shift
 
