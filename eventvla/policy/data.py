@@ -49,7 +49,8 @@ def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple
     chosen = sorted(e.episode_index for e in infos if e.episode_index not in set(exclude)
                     and by_task.get(e.task, condition) in ("all", e.condition))
     if not chosen:
-        raise ValueError(f"{Path(root)}/meta/eventvla_episodes.jsonl: no {condition} episodes "
+        chosen_by = f"{condition}" + (f" (episodes_by_task={by_task})" if by_task else "")
+        raise ValueError(f"{Path(root)}/meta/eventvla_episodes.jsonl: no episodes selected by episodes={chosen_by} "
                          f"(of {len(infos)}) left to train on")
     return chosen
 

@@ -36,3 +36,8 @@ def test_by_task_replaces_the_condition_for_the_tasks_it_names(root):
 def test_bad_selections_are_named(root, condition, by_task, named):
     with pytest.raises(ValueError, match=named.replace("[", r"\[").replace("]", r"\]")):
         select_episodes(root, condition, by_task=by_task)
+
+
+def test_an_empty_selection_names_what_selected_it(root):
+    with pytest.raises(ValueError, match=r"no episodes selected by episodes=static \(episodes_by_task=\{'moving_target'"):
+        select_episodes(root, "static", exclude=[0, 2, 4], by_task={"moving_target": "static"})
