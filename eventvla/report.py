@@ -126,6 +126,12 @@ def _loss_plot(metrics: list[dict], out: Path, title: str) -> Path | None:
     return save_png(fig, out, dpi=110, tight=False)
 
 
+def _timings(run: Path) -> list[list[str]]:
+    """The fields of each line of ``timings.tsv`` (stage, seconds); empty without the file."""
+    path = run / "timings.tsv"
+    return [line.split("\t") for line in path.read_text().splitlines()] if path.is_file() else []
+
+
 def _pct(rate: float) -> str:
     return f"{100 * rate:.0f} %"
 
@@ -140,8 +146,8 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
         rows.append({"target": target, "measured": "-" if measured is None else measured,
                      "met": "no data" if measured is None else "yes" if met else "no"})
 
-    timings = (run / "timings.tsv").read_text().splitlines() if (run / "timings.tsv").is_file() else []
-    minutes = sum(float(line.split("\t")[1]) for line in timings if line.count("\t") == 1) / 60
+    timings = _timings(run)
+    minutes = sum(float(fields[1]) for fields in timings if len(fields) == 2) / 60
     add(f"stage time <= {targets.stage_minutes_max:g} min", f"{minutes:.1f} min" if timings else None,
         minutes <= targets.stage_minutes_max)
 
@@ -194,8 +200,7 @@ def build_report(cfg: ReportConfig) -> Path:
     parts.append(f"## Targets ({met} of {len(targets)} met)\n\n" + _table(targets))
     atomic_write_json(figs / "targets.json", targets)
 
-    timings = [dict(zip(("stage", "seconds"), line.split("\t"), strict=False))
-               for line in (run / "timings.tsv").read_text().splitlines()] if (run / "timings.tsv").is_file() else []
+    timings = [dict(zip(("stage", "seconds"), fields, strict=False)) for fields in _timings(run)]
     parts.append("## Stage wall times (this machine)\n\n" + _table(timings))
 
     summary = _json(run / "dataset" / "import_summary.json")
