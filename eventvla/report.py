@@ -155,8 +155,8 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
     cells = results.get("cells", {}) if isinstance(results, dict) else {}
 
     def full(method: str, setting: str) -> float | None:
-        cell = cells.get(method, {}).get(setting)
-        return float(cell["full"]["rate"]) if cell else None
+        rate = cells.get(method, {}).get(setting, {}).get("full", {}).get("rate")
+        return None if rate is None else float(rate)  # None: no cell, or a cell of 0 trials
 
     for setting in targets.competence_settings:
         rate = full(targets.competence_method, setting)

@@ -54,6 +54,12 @@ def test_targets_follow_the_config_and_say_no_data_without_artifacts(tmp_path):
     rows = {r["target"]: r for r in check_targets(run, Targets(method_min={"dynamic_obstacle": 0.5}))}
     assert rows["event full success on dynamic_obstacle >= 50 %"]["met"] == "yes"
     assert "event full success on static_obstacle >= 70 %" not in rows
+    # a cell of 0 trials has rate None (eventvla.sim.trials.success_summary): no data, not a crash
+    results = json.loads((run / "benchmark" / "results.json").read_text())
+    results["cells"]["gap0"]["static_obstacle"]["full"]["rate"] = None
+    (run / "benchmark" / "results.json").write_text(json.dumps(results))
+    rows = {r["target"]: r for r in check_targets(run, Targets())}
+    assert rows["gap0 full success on static_obstacle >= 80 %"]["met"] == "no data"
     empty = check_targets(tmp_path / "empty", Targets())
     assert empty and all(r["met"] == "no data" and r["measured"] == "-" for r in empty)
 
