@@ -14,6 +14,7 @@ Usage:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -79,6 +80,10 @@ class EventvlaSim(Robot):
         pass
 
     def connect(self, calibrate: bool = True) -> None:
+        # mujoco picks its OpenGL platform when World imports it: without a display its default (GLFW)
+        # dies with "an OpenGL platform library has not been loaded", so render offscreen with EGL as
+        # the recorder and the replay do (an exported MUJOCO_GL still wins).
+        os.environ.setdefault("MUJOCO_GL", "egl")
         self.world = World(self.config.world)
         self._obs = self.world.reset()
 
