@@ -166,6 +166,67 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
+def non_default(cfg: Any) -> dict[str, Any]:
+    """The fields of a dataclass config that differ from its schema's defaults, nested, as plain
+    JSON-able data (as :func:`to_dict`). A field without a default always counts.
+
+    What a cache key should hash: a field added later with a default that keeps the old behaviour
+    leaves it unchanged (``pipelines/base_key.sh`` keys the shipped base policy so).
+
+    Example:
+        non_default(load_config("train_base", TrainBaseConfig, ["steps=5"]))  # {"steps": 5, ...}
+    """
+    return _changed(cfg, None)
+
+
+_SAME = object()  # _difference: nothing to record
+
+
+def _changed(value: Any, default: Any) -> dict[str, Any]:
+    """Fields of the dataclass ``value`` unlike ``default``'s (an instance of the same class), or unlike
+    the class's own field defaults when ``default`` is None."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(value):
+        if default is not None:
+            reference = getattr(default, f.name)
+        elif f.default is not dataclasses.MISSING:
+            reference = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            reference = f.default_factory()
+        else:
+            reference = _SAME  # no default: always recorded
+        diff = _difference(getattr(value, f.name), reference)
+        if diff is not _SAME:
+            out[f.name] = diff
+    return out
+
+
+def _difference(current: Any, reference: Any) -> Any:
+    """``_SAME``, or what to record of ``current``: a dataclass as its changed fields (against
+    ``reference`` when it is of the same class, else its class's defaults), a mapping key by key."""
+    if dataclasses.is_dataclass(current) and not isinstance(current, type):
+        if type(reference) is type(current):
+            return _changed(current, reference) or _SAME
+        return _changed(current, None)
+    if isinstance(current, dict) and isinstance(reference, dict):
+        out = {str(k): d for k, v in current.items() if (d := _difference(v, reference.get(k, _SAME))) is not _SAME}
+        out.update({str(k): None for k in reference if k not in current})
+        return out or _SAME
+    plain = _plain(current)
+    return _SAME if reference is not _SAME and plain == _plain(reference) else plain
+
+
+def _plain(value: Any) -> Any:
+    """JSON-able data; a dataclass inside as its changed fields (so a defaulted new field stays out)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _changed(value, None)
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return json.loads(json.dumps(value, default=str))
+
+
 def to_yaml(cfg: Any) -> str:
     """A dataclass config as YAML, the form written next to every artifact."""
     from omegaconf import OmegaConf

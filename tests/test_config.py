@@ -137,3 +137,44 @@ def test_a_primary_yaml_holds_only_what_differs_from_its_schema(command):
     doc = OmegaConf.to_container(OmegaConf.load(config.CONF_DIR / f"{command}.yaml"))
     assert _same_as_schema(doc, schema) == [], f"conf/{command}.yaml repeats its schema's defaults"
     assert _same_as_schema({"a": 1, "b": {"c": 2, "d": 3}}, {"a": 1, "b": {"c": 2, "d": 4}}) == ["a", "b.c"]
+
+
+@dataclass(frozen=True)
+class Camera:
+    topic: str = "/cam"
+    max_age_s: float = 0.05
+
+
+@dataclass(frozen=True)
+class KeyedSchema:
+    """Schema, then a field added later with a default that keeps the old behaviour (``extra``), and a
+    mapping of dataclasses (as the topic map's cameras)."""
+
+    seed: int = 0
+    inner: Inner = field(default_factory=lambda: Inner(rate_hz=30.0))
+    cameras: dict[str, Camera] = field(default_factory=dict)
+    extra: Inner = field(default_factory=Inner)
+
+
+def test_non_default_keeps_only_the_fields_set_away_from_the_schema():
+    """What the base key hashes (pipelines/base_key.sh): a defaulted field added later leaves it as it was."""
+    assert config.non_default(KeyedSchema()) == {}
+    cfg = KeyedSchema(seed=3, inner=Inner(rate_hz=15.0), cameras={"front": Camera(max_age_s=0.1), "wrist": Camera()})
+    # the nested default is the field's own (Inner(30)), not Inner's class default (15)
+    assert config.non_default(cfg) == {"seed": 3, "inner": {"rate_hz": 15.0},
+                                       "cameras": {"front": {"max_age_s": 0.1}, "wrist": {}}}
+    assert config.non_default(dataclasses.replace(cfg, extra=Inner(rate_hz=1.0)))["extra"] == {"rate_hz": 1.0}
+
+
+def test_a_new_defaulted_field_leaves_a_real_configs_changes_as_they_were():
+    """The train-base config as the default preset resolves it, against the same schema grown by a field."""
+    from eventvla.policy.train import TrainConfig
+
+    cfg = config.load_config("train_base", TrainConfig, ["dataset_dir=@", "output_dir=@"])
+    grown = dataclasses.make_dataclass("Grown", [("new_knob", bool, field(default=False))], bases=(TrainConfig,),
+                                       frozen=True)
+    same = grown(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)})
+    changes = config.non_default(cfg)
+    assert changes == config.non_default(same) and changes["output_dir"] == "@"
+    assert config.to_dict(same) != config.to_dict(cfg)  # the printed config, which the key hashed before, moved
+    assert "new_knob" in config.non_default(dataclasses.replace(same, new_knob=True))

@@ -30,6 +30,31 @@ def test_shipped_base_key_is_the_default_presets_current_key(provenance):
     assert provenance["preset"] == "default" and "EVENTVLA_REBUILD_BASE=1" in provenance["rebuild"]
 
 
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict) and value:
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def test_every_field_the_shipped_base_was_built_with_is_unchanged(provenance):
+    """The key hashes only the fields set away from their defaults, so a changed default would slip past
+    it: every field of the configs the base recorded must still resolve to the value it was built with
+    (a field added since is absent from the record; the key test above holds it at its default)."""
+    current = json.loads(subprocess.run([REPO / "pipelines/base_key.sh", "--configs", "default"], check=True,
+                                        capture_output=True, text=True, timeout=300).stdout)
+    assert set(current) == set(provenance["configs"]) == {"sim record", "import-logs", "train-base"}
+    for stage, built in provenance["configs"].items():
+        now, then = _flat(current[stage]), _flat(built)
+        assert len(then) > 10
+        changed = {k: (then[k], now.get(k, "<gone>")) for k in then if now.get(k, "<gone>") != then[k]}
+        assert not changed, (f"{stage}: fields under pipelines/base/default changed value (shipped, now): {changed}; "
+                             f"rebuild and ship it: {provenance['rebuild']}")
+
+
 def test_shipped_base_loads_and_predicts_a_chunk_for_the_sim_world(provenance):
     handle = load_policy(SHIPPED / "final", expect_variant="tiny", device="cpu")
     assert handle.num_parameters() == provenance["train"]["num_parameters"]

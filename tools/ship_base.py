@@ -74,6 +74,9 @@ def ship(preset: str, run_dir: Path) -> Path:
                   "num_parameters": meta.get("num_parameters")},
         "corpus": {k: record[k] for k in ("episodes", "recorded", "skipped", "success") if k in record},
         "stage_seconds": {s: _seconds(timings, s) for s in ("base-record", "base-import", "train-base")},
+        # every field of the three configs, which tests/test_shipped_base.py holds the current ones to
+        "configs": json.loads(subprocess.run([REPO / "pipelines/base_key.sh", "--configs", preset], check=True,
+                                             capture_output=True, text=True).stdout),
     }
     target = REPO / "pipelines" / "base" / preset
     # final/ is the policy alone (the training state stays in the cache's train/checkpoints/)
