@@ -42,9 +42,8 @@ from eventvla.events.shards import (
 )
 from eventvla.io import atomic_write_json, is_done, rank_and_world
 from eventvla.keys import ACTION
-from eventvla.training import ensure_same_run
+from eventvla.training import RUN_CONFIG, ensure_same_run
 
-RUN_FILE = "run.json"
 SEED_RULE = "int.from_bytes(blake2b(f'{seed}:{episode}:{anchor}', digest_size=8), 'little') >> 1"
 #: Fields that do not change what is written (where and how the work is split): free to differ on resume.
 _RUNTIME_FIELDS = ("rank", "world_size", "aggregate", "overwrite")
@@ -162,15 +161,17 @@ def _fingerprint(cfg: BuildEventsConfig, checkpoint_sha: str) -> dict[str, Any]:
 
 
 def _open_output(cfg: BuildEventsConfig, out: Path, fingerprint: dict, world: int) -> None:
-    """Creates output_dir, or checks that it holds a build of the same config, checkpoint and world size."""
+    """Creates output_dir, or checks that it holds a build of the same config, checkpoint and world size.
+
+    Its one fingerprint file is ``run_config.json`` (:func:`eventvla.training.ensure_same_run`, as every
+    resumable stage): the config without the per-rank fields, the checkpoint's sha256 and the world size,
+    which the aggregation reads back.
+    """
     if cfg.overwrite and out.exists():
         shutil.rmtree(out)
     # config, checkpoint and world size (how episodes map to ranks) must be the build's own
     ensure_same_run(out, {**fingerprint["config"], "checkpoint_sha256": fingerprint["checkpoint_sha256"],
                           "world_size": world}, error=BuildEventsError)
-    run_path = out / RUN_FILE
-    if not run_path.is_file():
-        atomic_write_json(run_path, {**fingerprint, "world_size": world})
 
 
 def _select_episodes(cfg: BuildEventsConfig, root: Path, ranges: dict[int, tuple[int, int]]):
@@ -272,7 +273,7 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     if num_k < 1:
         raise BuildEventsError(f"delay_steps={cfg.delay_steps}: must be below the checkpoint's chunk size {horizon}")
     fingerprint = _fingerprint(cfg, sha256_tree(ckpt))
-    if is_done(out) and (out / RUN_FILE).is_file() and not cfg.overwrite:
+    if is_done(out) and (out / RUN_CONFIG).is_file() and not cfg.overwrite:
         _open_output(cfg, out, fingerprint, world)  # same settings, or a clear error
         return json.loads((out / "manifest.json").read_text())
     _open_output(cfg, out, fingerprint, world)
@@ -381,9 +382,9 @@ def _label_one(policy, dataset, ranges, info, cfg: BuildEventsConfig, passes, gw
 
 
 def _aggregate_only(out: Path) -> dict[str, Any]:
-    run_path, info_path = out / RUN_FILE, out / "ranks" / "run_info.json"
+    run_path, info_path = out / RUN_CONFIG, out / "ranks" / "run_info.json"
     if not run_path.is_file() or not info_path.is_file():
-        raise BuildEventsError(f"{out}: no {RUN_FILE} / ranks/run_info.json: nothing was built there")
+        raise BuildEventsError(f"{out}: no {RUN_CONFIG} / ranks/run_info.json: nothing was built there")
     world = json.loads(run_path.read_text())["world_size"]
     try:
         return aggregate(out, world, json.loads(info_path.read_text()))
