@@ -16,9 +16,9 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _imports(path: Path, modules: set[str]) -> set[str]:
+def _imports(path: Path, modules: set[str], typing_too: bool = False) -> set[str]:
     """Modules (eventvla's, and external dotted names) that ``path`` imports anywhere in its body
-    (function-level imports included, ``if TYPE_CHECKING:`` blocks not)."""
+    (function-level imports included, ``if TYPE_CHECKING:`` blocks only with ``typing_too``)."""
     name = _module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     out: set[str] = set()
@@ -26,7 +26,7 @@ def _imports(path: Path, modules: set[str]) -> set[str]:
     typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If) and "TYPE_CHECKING" in ast.unparse(block.test)
                    for stmt in block.body for n in ast.walk(stmt)}
     for node in ast.walk(tree):
-        if id(node) in typing_only:  # `if TYPE_CHECKING:` imports are for annotations, not run
+        if id(node) in typing_only and not typing_too:  # `if TYPE_CHECKING:` imports are for annotations, not run
             continue
         if isinstance(node, ast.Import):
             out.update(alias.name for alias in node.names)
@@ -40,10 +40,10 @@ def _imports(path: Path, modules: set[str]) -> set[str]:
     return out
 
 
-def _graph() -> dict[str, set[str]]:
+def _graph(typing_too: bool = False) -> dict[str, set[str]]:
     files = {_module_name(p): p for p in ROOT.rglob("*.py")}
     modules = set(files)
-    return {name: _imports(path, modules) for name, path in files.items()}
+    return {name: _imports(path, modules, typing_too) for name, path in files.items()}
 
 
 def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -94,6 +94,16 @@ def test_no_import_cycle_among_eventvla_modules():
     graph = {m: {i for i in deps if not m.startswith(i + ".")} for m, deps in graph.items()}
     assert len(graph) > 50 and "eventvla.sim.trials" in graph["eventvla.sim.replay"]
     assert _cycles(graph) == []
+
+
+def test_the_sim_world_and_its_perturbation_protocols_do_not_import_each_other():
+    """Not even for annotations: the protocols see the world through a Protocol of their own
+    (``eventvla.sim.protocol.PerturbedScene``), so the world's module is the only one that knows both."""
+    graph = _graph(typing_too=True)
+    assert "eventvla.sim.protocol" in graph["eventvla.sim.world"]
+    assert not any(d.startswith("eventvla.sim.world") for d in graph["eventvla.sim.protocol"])
+    sim = {m: {d for d in deps if d.startswith("eventvla.sim.")} for m, deps in graph.items() if m.startswith("eventvla.sim.")}
+    assert _cycles(sim) == []
 
 
 def _importers_of(prefix: str) -> set[str]:

@@ -20,14 +20,11 @@ Usage:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from eventvla.sim.scene import OBSTACLE_RADIUS, PLATE_RADIUS, TABLE_HALF, Layout
-
-if TYPE_CHECKING:
-    from eventvla.sim.world import World
 
 
 @dataclass(frozen=True)
@@ -42,8 +39,39 @@ class Perturbation:
         return {"kind": self.kind, "t": round(self.t, 6), **self.details}
 
 
+class PerturbedScene(Protocol):
+    """What a perturbation protocol reads from and does to the scene: positions in m (world frame),
+    sim time in s. :class:`eventvla.sim.world.World` is one; the protocols never import it, so that
+    the world imports the protocols and not the other way round."""
+
+    @property
+    def t(self) -> float: ...
+
+    def stages(self) -> dict[str, bool]: ...
+
+    def hand_pos(self) -> np.ndarray: ...
+
+    def hand_vel(self) -> np.ndarray: ...
+
+    def cube_pos(self) -> np.ndarray: ...
+
+    def plate_pos(self) -> np.ndarray: ...
+
+    def obstacle_pos(self) -> np.ndarray: ...
+
+    def plate_moving(self) -> bool: ...
+
+    def grasped(self) -> bool: ...
+
+    def in_place_region(self) -> bool: ...
+
+    def move_obstacle(self, xy: np.ndarray) -> None: ...
+
+    def move_plate(self, xy: np.ndarray, duration_s: float) -> None: ...
+
+
 class PerturbationProtocol(Protocol):
-    def update(self, world: World) -> list[Perturbation]:
+    def update(self, world: PerturbedScene) -> list[Perturbation]:
         """Called once per control step, after physics; returns the perturbations it started."""
         ...
 
@@ -51,7 +79,7 @@ class PerturbationProtocol(Protocol):
 class NoPerturbation:
     """The static condition: the scene never changes after reset."""
 
-    def update(self, world: World) -> list[Perturbation]:
+    def update(self, world: PerturbedScene) -> list[Perturbation]:
         return []
 
 
@@ -73,7 +101,7 @@ class ObstacleIntruder:
         self.last_t = -np.inf
         self.last_heading: np.ndarray | None = None
 
-    def update(self, world: World) -> list[Perturbation]:
+    def update(self, world: PerturbedScene) -> list[Perturbation]:
         if self.moves >= self.max_moves or not world.stages()["pick"] or world.t - self.last_t < self.min_interval_s:
             return []
         hand, vel = world.hand_pos()[:2], world.hand_vel()[:2]
@@ -112,7 +140,7 @@ class PlateEvader:
         self.speed = speed
         self.moves = 0
 
-    def update(self, world: World) -> list[Perturbation]:
+    def update(self, world: PerturbedScene) -> list[Perturbation]:
         if self.moves >= self.max_moves or world.plate_moving() or world.stages()["place"]:
             return []
         cube, plate = world.cube_pos(), world.plate_pos()[:2]
