@@ -144,7 +144,7 @@ def train(cfg: TrainConfig) -> Path:
 
     from eventvla.config import save_resolved, to_dict
     from eventvla.episodes import read_episode_infos
-    from eventvla.io import atomic_dir, atomic_write_json, is_done, mark_done
+    from eventvla.io import atomic_dir, is_done, mark_done
     from eventvla.policy import adapter
     from eventvla.policy.augment import ImageAugment
     from eventvla.policy.data import (
@@ -294,7 +294,6 @@ def train(cfg: TrainConfig) -> Path:
         with atomic_dir(final, overwrite=True) as tmp:
             adapter.save_policy(handle, tmp, extra={"training": run_info})
             save_resolved(cfg, tmp)
-        atomic_write_json(out / "run.json", run_info)
         mark_done(out, {"final": "final", "steps": step, "seed": cfg.seed})
     return final
 

@@ -62,6 +62,8 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     assert meta["training"]["train_episodes"] == static[:-1]
     assert meta["training"]["heldout_episodes"] == static[-1:]
     assert set(meta["training"]["episodes_seen"]) <= set(static[:-1])
+    # one record of the run's outcome, inside the checkpoint; the run folder keeps the resume fingerprint
+    assert sorted(p.name for p in run.glob("*.json")) == ["run_config.json"]
 
     # Held-out evaluation against holding still: static held-out episode, dynamic (perturbed) anchors.
     from eventvla.policy.evaluate import evaluate_policy
