@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MALLOC_TRIM_THRESHOLD_ := 1073741824
 export MALLOC_MMAP_THRESHOLD_ := 1073741824
 
-.PHONY: env test test-slow lint demo lock clean-env
+.PHONY: env test test-slow lint docs demo lock clean-env
 
 env:
 	@tools/bootstrap.sh
@@ -21,10 +21,15 @@ test: env
 test-slow: env
 	$(PY) -m pytest -m "slow" -q
 
-## Ruff, then the import contracts of pyproject.toml ([tool.importlinter]).
+## Ruff, the import contracts of pyproject.toml ([tool.importlinter]), then the docs site in strict mode.
 lint: env
 	.venv/bin/ruff check eventvla tests benchmarks pipelines tools
 	.venv/bin/lint-imports
+	tools/docs.sh
+
+## The docs site (mkdocs.yml over docs/) in strict mode into site/; mkdocs in a pinned venv of its own.
+docs: env
+	tools/docs.sh
 
 ## The embedded pipeline on the default preset (see pipelines/README.md).
 demo: env

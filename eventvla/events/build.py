@@ -70,7 +70,7 @@ class BuildEventsConfig:
             prefix MSE averages over; empty = all of them, Algorithm 1 as written. The embedded
             world labels ``[x, y]``: its events displace the path in the table's plane, while z and the
             binary gripper follow the task's phase (descent, grasp, release), whose timing differs
-            between policy and demonstrator in static scenes too (README, "Event labels").
+            between policy and demonstrator in static scenes too (docs/events.md, "Event labels").
         episodes: Episode indices to label (empty = all).
         conditions: Conditions to label.
         short_episodes: ``skip`` (reported in the manifest) or ``error`` for episodes shorter than H.

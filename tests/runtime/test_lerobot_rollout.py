@@ -1,6 +1,6 @@
 """``lerobot-rollout`` drives the MuJoCo world with an eventvla policy and bundle, end to end, on the CPU.
 
-The command line is the documented one (README, "lerobot-rollout"): eventvla's strategy, sim robot and
+The command line is the documented one (README and docs/deployment.md, "lerobot-rollout"): eventvla's strategy, sim robot and
 exported policy, once with the event engine on the bundle's estimator and once with lerobot's own RTC
 engine. Both write ``rollout.json`` with the episode outcome and the accounting. (Here, beside the
 runtime's fixtures: the run folder with a tiny policy and its bundle is built once per session.)
