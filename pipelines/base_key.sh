@@ -21,10 +21,10 @@ PRESET=${1:-default}
 source "pipelines/presets/$PRESET.sh"
 PY=${EVENTVLA_PYTHON:-.venv/bin/python}
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
-stages() {  # $1: "" (the changed fields) or --all
-  $PY tools/config_changes.py $1 sim record "${BASE_RECORD[@]}" output_dir=@
-  $PY tools/config_changes.py $1 import-logs "${IMPORT[@]}" output_dir=@
-  $PY tools/config_changes.py $1 train-base "${TRAIN_BASE[@]}" dataset_dir=@ output_dir=@
+stages() {  # $1: "" (the changed fields) or --all; one line per stage, one process for the three
+  $PY tools/config_changes.py $1 sim record "${BASE_RECORD[@]}" output_dir=@ \
+    --then import-logs "${IMPORT[@]}" output_dir=@ \
+    --then train-base "${TRAIN_BASE[@]}" dataset_dir=@ output_dir=@
 }
 if [[ $MODE == configs ]]; then
   stages --all | $PY -c 'import json, sys; print(json.dumps(dict(zip(["sim record", "import-logs", "train-base"],

@@ -6,7 +6,8 @@ the old behaviour does not re-key the shipped base policy.
 
 Usage:
     .venv/bin/python tools/config_changes.py sim record sim_preset=base_corpus output_dir=@
-    .venv/bin/python tools/config_changes.py --all train-base steps=20 dataset_dir=@ output_dir=@
+    .venv/bin/python tools/config_changes.py --all train-base steps=20 dataset_dir=@ output_dir=@ \
+        --then import-logs use_videos=false output_dir=@
 """
 
 from __future__ import annotations
@@ -21,9 +22,23 @@ from eventvla.errors import EventvlaError
 
 
 def main(argv: list[str]) -> int:
-    """``argv``: ``--all`` or not, the command's words as typed after ``eventvla``, then Hydra overrides."""
+    """``argv``: ``--all`` or not, then one or more commands separated by ``--then``, each the command's
+    words as typed after ``eventvla`` and its Hydra overrides; prints one line per command."""
     every = argv[:1] == ["--all"]
     argv = argv[1:] if every else argv
+    commands: list[list[str]] = [[]]
+    for word in argv:
+        if word == "--then":
+            commands.append([])
+        else:
+            commands[-1].append(word)
+    for command in commands:
+        if (code := _print(command, every)) != 0:
+            return code
+    return 0
+
+
+def _print(argv: list[str], every: bool) -> int:
     for name, (words, schema) in sorted(SCHEMAS.items(), key=lambda item: -len(item[1][0])):
         if tuple(argv[: len(words)]) == words:
             try:
