@@ -110,15 +110,26 @@ class VisionModule(nn.Module):
 
 
 class EstimatorModule(nn.Module):
-    """The event estimator: ``forward(anchor_features, current_images) -> (B,) score``."""
+    """The event estimator: ``forward(anchor_features, current_images) -> (B,) score`` (the learned
+    decoder), and the training-free ``feature_distance(anchor_features, current_images, camera_weights)``
+    on the same vision encoder (:mod:`eventvla.events.featdist`; the weights are a task's cameras,
+    ``bundle.json["featdist"]``)."""
 
-    def __init__(self, vision: nn.Module, decoder: nn.Module):
+    def __init__(self, vision: nn.Module, decoder: nn.Module, featdist: nn.Module):
         super().__init__()
         self.vision = vision
         self.decoder = decoder
+        self.featdist = featdist
 
     def forward(self, anchor_features: torch.Tensor, current_images: torch.Tensor) -> torch.Tensor:
         return self.decoder(anchor_features, self.vision(current_images))
+
+    @torch.jit.export
+    def feature_distance(self, anchor_features: torch.Tensor, current_images: torch.Tensor,
+                         camera_weights: torch.Tensor) -> torch.Tensor:
+        """The RMS difference of the current images' features from the anchor's over the cameras whose
+        weight is 1 (``event_featdist``)."""
+        return self.featdist(anchor_features, self.vision(current_images), camera_weights)
 
     @torch.jit.export
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -150,9 +161,12 @@ def script_estimator(vision_encoder: nn.Module, decoder: nn.Module, n_cams: int,
         # VisionModule wrapper enforces; the tracer's warnings about them are expected
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         traced = torch.jit.trace(vision_encoder, example, check_trace=False)
+    from eventvla.events.featdist import FeatureDistance
+
     vision = torch.jit.script(VisionModule(traced, n_cams, image_hw, resolution))
     decoder_s = torch.jit.script(decoder.to(device).eval())
-    estimator = torch.jit.script(EstimatorModule(vision, decoder_s))
+    featdist = torch.jit.script(FeatureDistance(n_cams).to(device).eval())
+    estimator = torch.jit.script(EstimatorModule(vision, decoder_s, featdist))
     return vision, decoder_s, estimator
 
 
@@ -196,7 +210,10 @@ def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Mod
         ref = decoder(vision_encoder(anchor), vision_encoder(current)).float()
         got = estimator.score_images(anchor, current)
         feats = estimator.encode(anchor)
-    diff = float((got - ref).abs().max())
+        weights = torch.ones(len(cams), device=device)
+        fd_ref = (vision_encoder(current).float() - feats).pow(2).mean(dim=(2, 3)).mean(dim=1).sqrt()
+        fd_got = estimator.feature_distance(feats, current, weights)
+    diff = max(float((got - ref).abs().max()), float((fd_got - fd_ref).abs().max()))
     if dtype == "float32" and not diff <= verify_atol:
         raise BundleError(f"{out_dir}: the scripted estimator differs from the Python modules by {diff:.3g} "
                           f"(> verify_atol = {verify_atol}); the export is not faithful")
@@ -211,6 +228,8 @@ def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Mod
                       "its resize-with-pad, not an input size",
             "cameras": cams, "image_shape": [c, h, w], "resolution": list(res),
             "feature_shape": list(feats.shape[1:]), "score": "(B,) float32, event-label units (>= 0)",
+            "feature_distance": "feature_distance(anchor_features, current_images, camera_weights (n_cams,) "
+                                "float 0/1) -> (B,) RMS feature difference; a task's weights: featdist.tasks",
             "device": device, "dtype": dtype,
         },
         "verification": {"batch": verify_batch, "seed": seed, "max_abs_diff": diff, "atol": verify_atol},
@@ -250,6 +269,28 @@ def check_calibrated_with(sched: SchedulerConfig, thresholds: dict[str, Any], pa
             raise BundleError(f"export.scheduler.{key}: the scheduler runs with {field_name} = {value_of(sched)} "
                               f"but {path} was calibrated with {field_name} = {recorded}; recalibrate, or "
                               f"export with the calibrated value")
+
+
+def _featdist_meta(thresholds: dict[str, Any], cameras: list[str], path: Path) -> dict[str, Any] | None:
+    """``bundle.json["featdist"]``: per task the feature-distance threshold, cameras and camera weights
+    (in the bundle's camera order), from ``thresholds.json["featdist"]``; None when it was not calibrated.
+
+    Raises:
+        BundleError: A task's featdist cameras that the policy does not have.
+    """
+    doc = thresholds.get("featdist")
+    if not doc:
+        return None
+    tasks = {}
+    for task, entry in doc["tasks"].items():
+        missing = [c for c in entry["cameras"] if c not in cameras]
+        if missing:
+            raise BundleError(f"{path}: featdist.tasks.{task}.cameras {missing} are not cameras of the policy "
+                              f"({cameras}); recalibrate with this policy's events")
+        tasks[task] = {"threshold": float(entry["threshold"]), "cameras": list(entry["cameras"]),
+                       "weights": [1.0 if c in entry["cameras"] else 0.0 for c in cameras],
+                       "auroc_event_vs_static": entry.get("auroc_event_vs_static")}
+    return {"score": doc.get("score"), "tasks": tasks}
 
 
 def export_bundle(cfg: ExportConfig) -> Path:
@@ -292,6 +333,7 @@ def export_bundle(cfg: ExportConfig) -> Path:
                              "resolution": list(policy.config.image_resolution)},
         "thresholds": {"percentile": thresholds["percentile"], "consecutive": thresholds["consecutive"],
                        "tasks": {t: float(e["threshold"]) for t, e in thresholds["tasks"].items()}},
+        "featdist": _featdist_meta(thresholds, list(policy.cameras), thr_path),
         "scheduler": scheduler_params(sched),
         "scheduler_presets": scheduler_presets(),  # read by Bundle.scheduler_config
         "policy": {"variant": policy.variant, "chunk_size": policy.chunk_size, "action_dim": policy.action_dim,

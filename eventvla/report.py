@@ -158,18 +158,25 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
         rate = cells.get(method, {}).get(setting, {}).get("full", {}).get("rate")
         return None if rate is None else float(rate)  # None: no cell, or a cell of 0 trials
 
+    def with_ci(method: str, setting: str) -> str:
+        """``50 % [30-70]``: the point estimate a target is read on, its Wilson 95 % interval beside it."""
+        ci = cells.get(method, {}).get(setting, {}).get("full", {}).get("ci95")
+        text = _pct(full(method, setting))
+        return text if not ci else f"{text} [{100 * ci[0]:.0f}-{100 * ci[1]:.0f}]"
+
     for setting in targets.competence_settings:
         rate = full(targets.competence_method, setting)
         add(f"{targets.competence_method} full success on {setting} >= {_pct(targets.competence_min)}",
-            None if rate is None else _pct(rate), rate is not None and rate >= targets.competence_min)
+            None if rate is None else with_ci(targets.competence_method, setting),
+            rate is not None and rate >= targets.competence_min)
     for setting, minimum in targets.method_min.items():
         rate = full(targets.method, setting)
-        add(f"{targets.method} full success on {setting} >= {_pct(minimum)}", None if rate is None else _pct(rate),
-            rate is not None and rate >= minimum)
+        add(f"{targets.method} full success on {setting} >= {_pct(minimum)}",
+            None if rate is None else with_ci(targets.method, setting), rate is not None and rate >= minimum)
         others = {b: r for b in targets.baselines if (r := full(b, setting)) is not None}
         best = max(others, key=others.get) if others and rate is not None else None
         add(f"{targets.method} full success on {setting} >= every baseline",
-            None if best is None else f"{_pct(rate)} vs {best} {_pct(others[best])}",
+            None if best is None else f"{with_ci(targets.method, setting)} vs {best} {with_ci(best, setting)}",
             best is not None and rate >= others[best])
 
     metrics = _json(run / "decoder" / "metrics.json")

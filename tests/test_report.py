@@ -9,7 +9,11 @@ from eventvla.report import ReportConfig, Targets, build_report, check_targets
 
 
 def _cell(full: float, inferences: float = 10.0) -> dict:
-    return {"full": {"rate": full, "success": round(20 * full)}, "inferences": inferences, "trials": 20}
+    from eventvla.stats import wilson_interval
+
+    k = round(20 * full)
+    return {"full": {"rate": full, "success": k, "ci95": list(wilson_interval(k, 20))}, "inferences": inferences,
+            "trials": 20}
 
 
 def _run(root: Path, event_dynamic: float = 0.65) -> Path:
@@ -37,8 +41,8 @@ def test_targets_read_each_goal_from_the_run(tmp_path):
     assert rows["gap0 full success on moving_target_static >= 80 %"]["met"] == "no"
     # the best baseline per setting is named; event 70 % < gap0 85 % on the static obstacle
     assert rows["event full success on static_obstacle >= every baseline"] == {
-        "target": "event full success on static_obstacle >= every baseline", "measured": "70 % vs gap0 85 %",
-        "met": "no"}
+        "target": "event full success on static_obstacle >= every baseline",
+        "measured": "70 % [48-85] vs gap0 85 % [64-95]", "met": "no"}  # met on the point estimate, interval beside
     assert rows["event full success on dynamic_obstacle >= every baseline"]["met"] == "yes"
     assert rows["event full success on moving_target >= 60 %"]["met"] == "yes"
     assert rows["estimator AUROC on moving_target >= 0.85"]["met"] == "no"
@@ -69,7 +73,7 @@ def test_report_opens_with_the_targets_and_writes_them_as_json(tmp_path):
     out = build_report(ReportConfig(run_dir=str(run)))
     text = out.read_text()
     assert text.index("## Targets (") < text.index("## Stage wall times")
-    assert "| event full success on static_obstacle >= every baseline | 70 % vs gap0 85 % | no |" in text
+    assert "| event full success on static_obstacle >= every baseline | 70 % [48-85] vs gap0 85 % [64-95] | no |" in text
     rows = json.loads((run / "report" / "targets.json").read_text())
     met = sum(r["met"] == "yes" for r in rows)
     assert f"## Targets ({met} of {len(rows)} met)" in text

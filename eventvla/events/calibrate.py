@@ -46,6 +46,21 @@ class CalibrationError(DecoderError):
 
 
 @dataclass(frozen=True)
+class FeatDistOptions:
+    """The training-free feature-distance estimator (``event_featdist``; :mod:`eventvla.events.featdist`).
+
+    Attributes:
+        enabled: Calibrate it beside the decoder (its thresholds, cameras and trigger simulation go
+            into ``thresholds.json["featdist"]`` and from there into the bundle).
+        cameras: Camera names to use (e.g. ``[observation.images.front]`` or ``[all]``); empty = per
+            task, the camera subset with the best AUROC on the decoder's training episodes.
+    """
+
+    enabled: bool = True
+    cameras: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
 class CalibrateConfig:
     """``eventvla calibrate``.
 
@@ -65,6 +80,7 @@ class CalibrateConfig:
         batch_size: Pairs per decoder forward pass.
         hist_bins: Histogram bins of the score-distribution figures.
         threads: torch CPU threads.
+        featdist: The training-free estimator calibrated beside the decoder.
         overwrite: Replace an existing ``output_dir``.
     """
 
@@ -82,6 +98,7 @@ class CalibrateConfig:
     batch_size: int = 512
     hist_bins: int = 40
     threads: int = 2
+    featdist: FeatDistOptions = field(default_factory=FeatDistOptions)
     overwrite: bool = False
 
 
@@ -136,12 +153,14 @@ def static_episodes_for(episodes: list[dict], task: str, held_out: set[int] | No
 
 
 def evaluation_offsets(chunk_size: int, delay_steps: int, estimator_every: int) -> list[int]:
-    """Steps after an anchor at which the estimator runs: from the chunk's arrival (d) every e steps,
-    before the scheduled next inference at H: d, d + e, ... < H."""
+    """Steps after an anchor at which the runtime's estimator scores when no event fires: from the
+    chunk's arrival (d) every e steps, up to and including H, the tick the scheduled next inference
+    starts (the runtime scores before it schedules within a tick, so a score there can still make
+    that inference an event): d, d + e, ... <= H. With H = 50, d = 5, e = 2 the last one is 49."""
     if estimator_every < 1 or not 0 < delay_steps < chunk_size:
         raise CalibrationError(f"estimator_every={estimator_every}, H={chunk_size}, d={delay_steps}: "
                                "expected estimator_every >= 1 and 0 < d < H")
-    return list(range(delay_steps, chunk_size, estimator_every))
+    return list(range(delay_steps, chunk_size + 1, estimator_every))
 
 
 def simulate_episode(score_fn: Callable[[int, np.ndarray], np.ndarray], num_frames: int, threshold: float,
@@ -191,15 +210,13 @@ def simulate_episode(score_fn: Callable[[int, np.ndarray], np.ndarray], num_fram
 
 def perturbation_delays(sim: SimulatedEpisode, perturbations: list[int], num_frames: int) -> list[dict]:
     """Per perturbation frame p: frames to the first trigger >= p and to the first new anchor >= p,
-    both before the next perturbation (None = none before it / the end)."""
-    out = []
-    bounds = [*sorted(perturbations), num_frames]
-    for p, nxt in zip(bounds[:-1], bounds[1:], strict=True):
-        trig = next((t for t in sim.triggers if p <= t < nxt), None)
-        anchor = next((a for a in sim.anchors if p <= a < nxt), None)
-        out.append({"perturbation_frame": int(p), "trigger_delay_frames": None if trig is None else trig - p,
-                    "reanchor_delay_frames": None if anchor is None else anchor - p})
-    return out
+    both before the next perturbation (None = none before it / the end); the closed-loop trials use
+    the same rule (:func:`eventvla.runtime.trigger.detection_delays`)."""
+    from eventvla.runtime.trigger import detection_delays
+
+    return [{"perturbation_frame": row["perturbation"], "trigger_delay_frames": row["trigger_delay"],
+             "reanchor_delay_frames": row["reanchor_delay"]}
+            for row in detection_delays(sim.triggers, perturbations, num_frames, reanchors=sim.anchors)]
 
 
 # ------------------------------------------------------------------------------------ stage
@@ -255,7 +272,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
 
     tasks = sorted({e["task"] for e in store.episodes})
     by_index = {int(e["episode_index"]): e for e in store.episodes}
-    entries, distributions, sims = {}, {}, {}
+    entries, distributions, sims, fd_entries, fd_sims = {}, {}, {}, {}, {}
     for task in tasks:
         static_eps, source, warning = static_episodes_for(store.episodes, task, held_out)
         if warning:
@@ -270,9 +287,15 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                          "n_static_episodes": len(static_eps), "static_episodes": static_eps, "source": source,
                          "warning": warning,
                          "label_threshold": percentile_threshold(static["score"], cfg.percentile),
-                         "anchor_stride": cfg.anchor_stride, "dynamic_episodes": dyn_eps}
+                         "anchor_stride": cfg.anchor_stride, "dynamic_episodes": dyn_eps,
+                         # the decoder's held-out AUROC (train-decoder's metrics), beside featdist's
+                         "auroc_event_vs_static": meta.get("metrics", {}).get("per_task", {}).get(task, {}).get(
+                             "auroc_event_vs_static")}
         distributions[task] = {"static": static, "dynamic": dynamic}
         sims[task] = _simulate_task(model, store, static_eps, dyn_eps, by_index, threshold, H, d, fps, cfg)
+        if cfg.featdist.enabled:
+            fd_entries[task], fd_sims[task] = _calibrate_featdist(store, task, static_eps, dyn_eps, by_index, meta,
+                                                                  held_out, H, d, fps, cfg)
 
     decoder_dir = Path(cfg.decoder_dir)
     doc = {"percentile": cfg.percentile, "percentile_method": PERCENTILE_METHOD, "consecutive": cfg.consecutive,
@@ -280,6 +303,11 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
            "estimator_every_steps": cfg.estimator_every, "chunk_size": H, "delay_steps": d, "fps": fps,
            "tasks": entries, "warnings": warnings,
            "trigger_simulation": {t: s["summary"] for t, s in sims.items()},
+           "featdist": None if not cfg.featdist.enabled else {
+               "score": "RMS feature difference (anchor vs current) over the task's cameras (eventvla.events.featdist)",
+               "selection": "cameras by AUROC on the decoder's training episodes; held-out AUROC on its validation "
+                            f"episodes; threshold the P{cfg.percentile:g} of static held-out scores",
+               "tasks": fd_entries, "trigger_simulation": {t: s["summary"] for t, s in fd_sims.items()}},
            "decoder": {"dir": str(decoder_dir.resolve()), "weights_sha256": sha256_file(decoder_dir / WEIGHTS_FILE),
                        "steps": meta.get("steps"), "score_scale": dcfg.score_scale},
            "events": {"dir": str(Path(events_dir).resolve()),
@@ -287,14 +315,62 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
            "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
            "versions": versions(), "git": git_commit()}
     with atomic_dir(out, overwrite=True) as tmp:
-        write_report(tmp, distributions, entries, sims, cfg.percentile, cfg.hist_bins)
+        write_report(tmp, distributions, entries, sims, cfg.percentile, cfg.hist_bins, fd_entries, fd_sims)
         atomic_write_json(tmp / "trigger_simulation.json", sims)
+        if fd_sims:
+            atomic_write_json(tmp / "trigger_simulation_featdist.json", fd_sims)
         atomic_write_json(tmp / "thresholds.json", doc)
         save_resolved(cfg, tmp)
         record_run(tmp, **same_run)
         atomic_write_json(tmp / "_SUCCESS", {"tasks": tasks})
     atomic_write_json(cfg.thresholds_path, doc)
     return doc
+
+
+def _calibrate_featdist(store, task: str, static_eps: list[int], dyn_eps: list[int], by_index: dict[int, dict],
+                        meta: dict, held_out: set[int] | None, H: int, d: int, fps: float,
+                        cfg: CalibrateConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+    """One task's feature-distance estimator: cameras chosen by AUROC on the decoder's training
+    episodes (all episodes without a split), the threshold as the percentile of static held-out scores
+    (the decoder's static episodes), the held-out AUROC of every camera subset, the trigger simulation."""
+    from eventvla.events.featdist import (
+        FeatureDistance,
+        camera_subsets,
+        choose_cameras,
+        pair_camera_ms,
+        scores_from_ms,
+        subset_aurocs,
+    )
+    from eventvla.events.train import event_pair_mask, load_pairs
+
+    delay_frames = int(meta.get("reaction_delay_frames", 0))
+    subsets = camera_subsets(store.cameras)
+    mine = sorted(i for i, e in by_index.items() if e["task"] == task)
+    train_eps = [i for i in mine if held_out is None or i not in held_out]
+    val_eps = [i for i in mine if held_out is None or i in held_out]
+
+    def aurocs(episodes: list[int]) -> dict[str, float]:
+        pairs = load_pairs(store, episodes, cfg.dynamic_anchor_stride,
+                           columns=("episode_index", "anchor_frame", "current_frame", "condition"))
+        positives = event_pair_mask(pairs, store.episodes, delay_frames)
+        return subset_aurocs(pair_camera_ms(store, pairs), positives, pairs["condition"] == "static", subsets)
+
+    selection = aurocs(train_eps)
+    try:
+        chosen = choose_cameras(selection, list(cfg.featdist.cameras), subsets)
+    except ValueError as err:
+        raise CalibrationError(str(err)) from err
+    cams = subsets[chosen]
+    heldout = aurocs(val_eps) if held_out is not None else selection
+    static = load_pairs(store, static_eps, cfg.anchor_stride, columns=("episode_index", "anchor_frame", "current_frame"))
+    threshold = percentile_threshold(scores_from_ms(pair_camera_ms(store, static), cams), cfg.percentile)
+    sim = _simulate_task(FeatureDistance(len(store.cameras), cams), store, static_eps, dyn_eps, by_index, threshold,
+                         H, d, fps, cfg)
+    entry = {"threshold": threshold, "cameras": [store.cameras[i] for i in cams], "camera_indices": cams,
+             "subset": chosen, "selection_auroc": selection, "selection_episodes": len(train_eps),
+             "heldout_auroc": heldout, "auroc_event_vs_static": heldout[chosen], "heldout_episodes": len(val_eps),
+             "n_static_pairs": int(len(static["anchor_frame"])), "fixed": bool(cfg.featdist.cameras)}
+    return entry, sim
 
 
 def _simulate_task(model, store, static_eps: list[int], dyn_eps: list[int], by_index: dict[int, dict],
@@ -369,7 +445,7 @@ def summary_rows(distributions: dict[str, dict[str, dict[str, np.ndarray]]], ent
 
 
 def write_report(out_dir: Path, distributions: dict, entries: dict, sims: dict, percentile: float,
-                 bins: int) -> None:
+                 bins: int, fd_entries: dict | None = None, fd_sims: dict | None = None) -> None:
     """Fig. 3-style PNGs (one per task), ``score_summary.{csv,md}`` and ``score_histogram.csv``."""
     import csv
 
@@ -410,10 +486,12 @@ def write_report(out_dir: Path, distributions: dict, entries: dict, sims: dict, 
         writer = csv.DictWriter(f, fieldnames=["task", "score", "condition", "log10_lo", "log10_hi", "count"])
         writer.writeheader()
         writer.writerows(hist_rows)
-    atomic_write_text(out_dir / "score_summary.md", _markdown(rows, entries, sims, percentile))
+    atomic_write_text(out_dir / "score_summary.md", _markdown(rows, entries, sims, percentile, fd_entries or {},
+                                                            fd_sims or {}))
 
 
-def _markdown(rows: list[dict], entries: dict, sims: dict, percentile: float) -> str:
+def _markdown(rows: list[dict], entries: dict, sims: dict, percentile: float, fd_entries: dict,
+              fd_sims: dict) -> str:
     def fmt(v) -> str:
         return f"{v:.4g}" if isinstance(v, float) else ("-" if v is None else str(v))
 
@@ -430,4 +508,20 @@ def _markdown(rows: list[dict], entries: dict, sims: dict, percentile: float) ->
     lines += ["", "## Two-consecutive rule, simulated runtime (held-out episodes)", "",
               "| task | " + " | ".join(keys) + " |", "|---|" + "---|" * len(keys)]
     lines += [f"| {t} | " + " | ".join(fmt(s["summary"][k]) for k in keys) + " |" for t, s in sims.items()]
+    if fd_entries:
+        lines += ["", "## Training-free feature distance (event_featdist) beside the decoder", "",
+                  "| task | estimator | cameras | threshold | held-out AUROC | " + " | ".join(keys) + " |",
+                  "|---|---|---|---|---|" + "---|" * len(keys)]
+        for t, e in entries.items():
+            auroc = e.get("auroc_event_vs_static")
+            lines.append(f"| {t} | decoder | all | {fmt(e['threshold'])} | {fmt(auroc)} | "
+                         + " | ".join(fmt(sims[t]["summary"][k]) for k in keys) + " |")
+            if t in fd_entries:
+                f = fd_entries[t]
+                lines.append(f"| {t} | featdist | {f['subset']} | {fmt(f['threshold'])} | "
+                             f"{fmt(f['auroc_event_vs_static'])} | "
+                             + " | ".join(fmt(fd_sims[t]["summary"][k]) for k in keys) + " |")
+        lines += ["", "Held-out AUROC of every camera subset (selection on the decoder's training episodes):", ""]
+        lines += [f"- {t}: " + ", ".join(f"{k} {fmt(v)} (selection {fmt(f['selection_auroc'][k])})"
+                                         for k, v in f["heldout_auroc"].items()) for t, f in fd_entries.items()]
     return "\n".join(lines) + "\n"

@@ -276,6 +276,20 @@ def evaluate(model, store, val: dict[str, np.ndarray], positives: np.ndarray, cf
     return out
 
 
+def featdist_metrics(store, pairs: dict[str, np.ndarray], positives: np.ndarray) -> dict[str, Any]:
+    """Held-out AUROC (post-perturbation vs static pairs) of the training-free feature distance, per
+    task and camera subset (``{"per_task": {task: {subset: auroc}}}``; :mod:`eventvla.events.featdist`)."""
+    from eventvla.events.featdist import camera_subsets, pair_camera_ms, subset_aurocs
+
+    ms = pair_camera_ms(store, pairs)
+    static = pairs["condition"] == "static"
+    subsets = camera_subsets(store.cameras)
+    return {"score": "RMS feature difference (anchor vs current), policy vision features",
+            "per_task": {task: subset_aurocs(ms, positives & (pairs["task"] == task), static & (pairs["task"] == task),
+                                             subsets)
+                         for task in sorted(set(pairs["task"].tolist()))}}
+
+
 # ------------------------------------------------------------------------------------------ stage
 def _prepare_output(out: Path, cfg: TrainDecoderConfig) -> None:
     """Refuses to mix runs: a resumable run must have been started with the same config."""
@@ -412,6 +426,8 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
         log.info("%s: stopped at step %d of %d (max_steps_per_run); rerun to continue", out, state["step"], cfg.steps)
         return {**metrics, "step": state["step"], "complete": False}
 
+    # the training-free row beside it, on the same held-out pairs (eventvla.events.featdist)
+    metrics["featdist"] = featdist_metrics(store, val, positives)
     manifest_path = Path(cfg.events_dir) / "manifest.json"
     metadata = {"score_scale": scale, "loss": cfg.loss, "steps": state["step"], "seed": cfg.seed,
                 "split": split, "fps": fps, "reaction_delay_frames": delay_frames,

@@ -46,6 +46,7 @@ from eventvla.io import atomic_write_json
 from eventvla.keys import STATE
 from eventvla.policy.adapter import handle_for_lerobot_policy
 from eventvla.runtime.api import Controller
+from eventvla.runtime.bundle import TRIGGERS
 
 logger = logging.getLogger(__name__)
 
@@ -64,6 +65,8 @@ class EventInferenceConfig(SyncInferenceConfig):
             ``pick_place``; lerobot's ``--task`` is the instruction the policy reads).
         scheduler: A scheduler recorded in the bundle (``event``; ``fixed_gap``/``sync`` for ablations).
         threshold: Overrides the bundle's threshold of ``bundle_task``.
+        trigger: The bundle's estimator that declares events: ``decoder`` (the learned event decoder)
+            or ``featdist`` (the training-free feature distance, its own threshold and cameras).
         clock: ``wall``: inference on a worker thread, a chunk joins when it is done (a robot);
             ``sim``: inference runs inside the tick and its chunk joins exactly d ticks later
             (reproducible episodes in the sim world).
@@ -76,6 +79,7 @@ class EventInferenceConfig(SyncInferenceConfig):
     bundle_task: str = ""
     scheduler: str = "event"
     threshold: float | None = None
+    trigger: str = "decoder"
     clock: str = "wall"
     seed: int = 0
     accounting_path: str = ""
@@ -86,6 +90,8 @@ class EventInferenceConfig(SyncInferenceConfig):
         super().__post_init__()
         if not self.bundle:
             raise InputError("--inference.type=event needs --inference.bundle=<bundle folder>")
+        if self.trigger not in TRIGGERS:
+            raise InputError(f"--inference.trigger={self.trigger!r}: expected one of {list(TRIGGERS)}")
         if self.clock not in ("wall", "sim"):
             raise InputError(f"--inference.clock={self.clock!r}: expected 'wall' or 'sim'")
         # Another strategy would run the placeholder sync engine lerobot builds for this config, i.e.
@@ -130,7 +136,8 @@ class EventInferenceEngine(InferenceEngine):
                              f"policy at {checkpoint} predicts {self.handle.action_dim}")
         self.controller = Controller(config.bundle, self.handle, scheduler=config.scheduler,
                                      task=config.bundle_task or None, clock=config.clock, seed=config.seed,
-                                     hold_fn=_no_command, threshold=config.threshold, **config.overrides())
+                                     hold_fn=_no_command, threshold=config.threshold, trigger=config.trigger,
+                                     **config.overrides())
         self._started = False
         logger.info("EventInferenceEngine: %r, bundle %s", self.controller.runtime.scheduler, config.bundle)
 

@@ -37,7 +37,7 @@ import torch
 
 from eventvla.images import to_chw_float
 from eventvla.keys import IMAGE_PREFIX, STATE, camera_name
-from eventvla.runtime.bundle import Bundle, load_bundle
+from eventvla.runtime.bundle import Bundle, check_trigger, load_bundle
 from eventvla.runtime.clock import Clock, make_clock
 from eventvla.runtime.loop import ChunkResult, Estimator, InferenceRequest, PolicyFn, Runtime
 from eventvla.runtime.schedulers import SchedulerConfig, build_scheduler
@@ -78,12 +78,27 @@ class BundleEstimator:
     Args:
         bundle: A loaded bundle.
         device: Where observations' images go (the module's device).
+        trigger: ``decoder`` (the learned event decoder) or ``featdist`` (the training-free feature
+            distance over ``task``'s calibrated cameras).
+        task: The task whose featdist cameras apply (``featdist`` only).
     """
 
-    def __init__(self, bundle: Bundle, device: str | None = None):
+    #: The anchor is the vision feature of the inference's observation (the policy's own forward).
+    anchor_from_policy = True
+
+    def __init__(self, bundle: Bundle, device: str | None = None, trigger: str = "decoder",
+                 task: str | None = None):
+        check_trigger(trigger)
         self.module = bundle.estimator
         self.cameras = bundle.cameras
         self.device = torch.device(device or bundle.meta["estimator"]["device"])
+        self.trigger = trigger
+        self.weights = None
+        if trigger == "featdist":
+            if task is None:
+                raise ValueError("trigger 'featdist' needs task= (its cameras are per task)")
+            self.weights = torch.tensor(bundle.featdist_task(task)["weights"], dtype=torch.float32,
+                                        device=self.device)
 
     def images(self, observation: Any) -> torch.Tensor:
         """(1, n_cams, 3, h, w) float [0, 1] in the bundle's camera order."""
@@ -94,12 +109,63 @@ class BundleEstimator:
         with torch.no_grad():
             return self.module.encode(self.images(observation))
 
+    @property
+    def batch_key(self) -> tuple:
+        """Estimators with equal keys score in one batch (:func:`eventvla.runtime.loop.score_all`)."""
+        weights = None if self.weights is None else tuple(self.weights.tolist())
+        return id(self.module), self.trigger, weights
+
     def score(self, anchor: Any, observation: Any) -> float:
-        anchor = torch.as_tensor(anchor, device=self.device)
-        if anchor.dim() == 3:  # one frame's (n_cams, tokens, width)
-            anchor = anchor.unsqueeze(0)
+        return self.score_batch([anchor], [observation])[0]
+
+    def score_batch(self, anchors: list[Any], observations: list[Any]) -> list[float]:
+        """The scores of several (anchor, observation) pairs in one forward of the module."""
+        rows = []
+        for anchor in anchors:
+            anchor = torch.as_tensor(anchor, device=self.device)
+            rows.append(anchor.unsqueeze(0) if anchor.dim() == 3 else anchor)  # one frame's (n_cams, tokens, width)
+        anchor = torch.cat(rows)
+        images = torch.cat([self.images(o) for o in observations])
         with torch.no_grad():
-            return float(self.module(anchor, self.images(observation))[0])
+            if self.weights is not None:
+                out = self.module.feature_distance(anchor, images, self.weights)
+            else:
+                out = self.module(anchor, images)
+        return [float(v) for v in out]
+
+
+def answer_requests(policy: Any, requests: list[InferenceRequest], seeds: list[int], task: str | None = None,
+                    frames: list[dict] | None = None) -> list[ChunkResult]:
+    """Chunks for several inference requests from a ``PolicyHandle``: the unguided ones in one batched
+    forward, RTC-guided ones (their leftovers differ in length) one at a time.
+
+    The flow noise of request r is seeded by ``(seeds[r], r.chunk_id)`` alone, so a request gets the
+    same noise whatever it is batched with; the leftover arrives in robot units and is mapped into the
+    model frame of the request's own state.
+
+    Args:
+        frames: The requests' observations as frame dicts (read at request time); None: read now.
+    """
+    frames = frames or [observation_frame(r.observation, policy.cameras, task) for r in requests]
+    out: list[ChunkResult | None] = [None] * len(requests)
+    plain = [i for i, r in enumerate(requests) if r.inference_delay is None]
+    groups = [plain] if plain else []
+    groups += [[i] for i, r in enumerate(requests) if r.inference_delay is not None]
+    for idx in groups:
+        batch = policy.make_batch([frames[i] for i in idx])
+        noise = policy.flow_noise([seeds[i] * 1_000_003 + requests[i].chunk_id for i in idx])
+        kwargs = {}
+        request = requests[idx[0]]
+        if request.inference_delay is not None:  # one guided request
+            left = request.prev_chunk_left_over
+            if left is not None:  # robot units -> the model frame of this request's state
+                left = policy.actions_to_model(torch.as_tensor(left).unsqueeze(0), batch.raw_state)
+            kwargs = {"inference_delay": request.inference_delay, "execution_horizon": request.execution_horizon,
+                      "prev_chunk_left_over": left}
+        result = policy.predict_chunk(batch, noise, **kwargs)
+        for row, i in enumerate(idx):
+            out[i] = ChunkResult(actions=result.actions[row].cpu().numpy(), features=result.features[row:row + 1])
+    return out
 
 
 def policy_callable(policy: Any, seed: int = 0, task: str | None = None) -> PolicyFn:
@@ -107,23 +173,75 @@ def policy_callable(policy: Any, seed: int = 0, task: str | None = None) -> Poli
 
     The flow noise is seeded per (seed, chunk index) for reproducible rollouts; RTC arguments are
     passed when the request carries them (the handle must then be ``policy.rtc(...)``'s twin); the
-    leftover arrives in robot units and is mapped into the model frame of the request's own state.
+    leftover arrives in robot units and is mapped into the model frame of the request's own state
+    (:func:`answer_requests`).
     """
 
     def policy_fn(request: InferenceRequest) -> ChunkResult:
-        batch = policy.make_batch([observation_frame(request.observation, policy.cameras, task)])
-        noise = policy.flow_noise([seed * 1_000_003 + request.chunk_id])
-        kwargs = {}
-        if request.inference_delay is not None:
-            left = request.prev_chunk_left_over
-            if left is not None:  # robot units -> the model frame of this request's state
-                left = policy.actions_to_model(torch.as_tensor(left).unsqueeze(0), batch.raw_state)
-            kwargs = {"inference_delay": request.inference_delay, "execution_horizon": request.execution_horizon,
-                      "prev_chunk_left_over": left}
-        out = policy.predict_chunk(batch, noise, **kwargs)
-        return ChunkResult(actions=out.actions[0].cpu().numpy(), features=out.features[0:1])
+        return answer_requests(policy, [request], [seed], task)[0]
 
     return policy_fn
+
+
+class PendingChunk:
+    """A chunk that a :class:`BatchedPolicy` answers later: reading ``actions`` or ``features`` answers
+    every request queued so far in one batched forward (in sim time, at the first arrival)."""
+
+    def __init__(self, batcher: BatchedPolicy):
+        self._batcher, self.value = batcher, None
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self._resolve().actions
+
+    @property
+    def features(self) -> Any:
+        return self._resolve().features
+
+    def _resolve(self) -> ChunkResult:
+        if self.value is None:
+            self._batcher.flush()
+        return self.value
+
+
+class BatchedPolicy:
+    """One ``PolicyHandle`` serving several runtimes stepped in lockstep (simulated time only): each
+    runtime's ``policy_fn`` (:meth:`policy_fn`) reads its request's observation at once and queues it;
+    the queue is answered in one batched forward when the first of its chunks is needed
+    (:func:`answer_requests`). Every request keeps its own seeded flow noise, so a trial's chunks
+    equal its unbatched ones to float tolerance.
+
+    Args:
+        policy: A ``PolicyHandle`` (its RTC twin for a guided scheduler).
+        task: The instruction used when an observation carries none.
+    """
+
+    def __init__(self, policy: Any, task: str | None = None):
+        self.policy, self.task = policy, task
+        self._queue: list[tuple[InferenceRequest, int, dict, PendingChunk]] = []
+        self.forwards = 0
+
+    def policy_fn(self, seed: int) -> PolicyFn:
+        """The ``policy_fn`` of the runtime whose flow noise is seeded with ``seed``."""
+
+        def policy_fn(request: InferenceRequest) -> ChunkResult:
+            pending = PendingChunk(self)
+            frame = observation_frame(request.observation, self.policy.cameras, self.task)  # read in its tick
+            self._queue.append((request, int(seed), frame, pending))
+            return pending  # type: ignore[return-value]
+
+        return policy_fn
+
+    def flush(self) -> None:
+        """Answers every queued request."""
+        queue, self._queue = self._queue, []
+        if not queue:
+            return
+        answers = answer_requests(self.policy, [q[0] for q in queue], [q[1] for q in queue], self.task,
+                                  frames=[q[2] for q in queue])
+        self.forwards += 1
+        for (_, _, _, pending), answer in zip(queue, answers, strict=True):
+            pending.value = answer
 
 
 class Controller:
@@ -143,13 +261,16 @@ class Controller:
         estimator: An estimator to use instead of the bundle's (``event`` only; e.g. the sim's
             perturbation oracle, ``eventvla.sim.expert.PerturbationOracle``).
         threshold: The event threshold to use instead of the bundle's for ``task`` (``event`` only).
+        trigger: The bundle's estimator that declares events: ``decoder`` (the learned event decoder,
+            the paper's) or ``featdist`` (the training-free feature distance, with its own per-task
+            threshold and cameras); ``event`` only.
         **overrides: SchedulerConfig fields to change (e.g. ``gap_steps=5``, ``delay_steps=8``).
     """
 
     def __init__(self, bundle: Bundle | str | Path, policy: Any, scheduler: str | SchedulerConfig = "event",
                  task: str | None = None, clock: str | Clock = "wall", seed: int = 0,
                  hold_fn: Callable[[Any], np.ndarray] | None = None, estimator: Estimator | None = None,
-                 threshold: float | None = None, **overrides: Any):
+                 threshold: float | None = None, trigger: str = "decoder", **overrides: Any):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         if isinstance(scheduler, SchedulerConfig):
             cfg = scheduler
@@ -160,7 +281,7 @@ class Controller:
         elif threshold is None:
             if task is None:
                 raise ValueError(f"scheduler 'event' needs task= (calibrated: {sorted(self.bundle.thresholds)})")
-            threshold = self.bundle.threshold(task)
+            threshold = self.bundle.threshold(task, trigger)
         sched = build_scheduler(cfg, threshold)
         if hasattr(policy, "predict_chunk"):
             if sched.guided:
@@ -171,7 +292,7 @@ class Controller:
         if not sched.uses_estimator:
             estimator = None
         elif estimator is None:
-            estimator = BundleEstimator(self.bundle)
+            estimator = BundleEstimator(self.bundle, trigger=trigger, task=task)
         self.scheduler_config = cfg
         self.runtime = Runtime(sched, policy, estimator, clock, hold_fn=hold_fn)
 

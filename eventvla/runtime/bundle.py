@@ -6,7 +6,9 @@ Layout (``eventvla export``; written atomically, ``_SUCCESS`` last)::
     bundle/
       estimator.pt     torch.jit: forward(anchor_features, current_images) -> (B,) score;
                        encode(images (B, n_cams, 3, h, w) float [0, 1]) -> (B, n_cams, tokens, width);
-                       score_images(anchor_images, current_images) -> (B,) score
+                       score_images(anchor_images, current_images) -> (B,) score;
+                       feature_distance(anchor_features, current_images, camera_weights) -> (B,)
+                       (the training-free score; a task's weights and threshold: bundle.json "featdist")
       decoder.pt       torch.jit: decoder(z_anchor, z_now) -> (B,) score (features computed elsewhere)
       bundle.json      format, format_version, estimator shapes, thresholds, scheduler, provenance,
                        files_sha256 (the same JSON, without files_sha256, is in every .pt's _extra_files)
@@ -31,7 +33,6 @@ Usage:
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,7 @@ from typing import Any
 import torch
 
 from eventvla.errors import InputError
-from eventvla.runtime.schedulers import SchedulerConfig
+from eventvla.runtime.schedulers import SchedulerConfig, with_preset
 
 FORMAT = "eventvla.bundle"
 FORMAT_VERSION = 1
@@ -51,8 +52,18 @@ THRESHOLDS_JSON = "thresholds.json"
 PARTS = {"estimator": "estimator.pt", "decoder": "decoder.pt"}
 
 
+#: What declares an event: the learned decoder, or the training-free feature distance.
+TRIGGERS: tuple[str, ...] = ("decoder", "featdist")
+
+
 class BundleError(InputError):
     """A bundle that cannot be written or loaded; the message names the file and the field."""
+
+
+def check_trigger(trigger: str) -> None:
+    """Raises BundleError naming ``trigger`` and the known ones."""
+    if trigger not in TRIGGERS:
+        raise BundleError(f"trigger {trigger!r}: expected one of {list(TRIGGERS)}")
 
 
 @dataclass
@@ -69,28 +80,41 @@ class Bundle:
     estimator: torch.jit.ScriptModule
     thresholds: dict[str, float]
 
-    def threshold(self, task: str) -> float:
-        """The event threshold of ``task``.
+    def threshold(self, task: str, trigger: str = "decoder") -> float:
+        """The event threshold of ``task`` for the learned decoder or the feature distance.
 
         Raises:
-            BundleError: The task was not calibrated (the message lists those that were).
+            BundleError: The task was not calibrated for that trigger (the message lists those that were).
         """
+        if trigger == "featdist":
+            return float(self.featdist_task(task)["threshold"])
+        check_trigger(trigger)
         if task not in self.thresholds:
             raise BundleError(f"{self.path / BUNDLE_JSON}: no threshold for task {task!r}; "
                               f"calibrated tasks: {sorted(self.thresholds)}")
         return self.thresholds[task]
 
+    def featdist_task(self, task: str) -> dict[str, Any]:
+        """``bundle.json["featdist"]["tasks"][task]``: threshold, cameras, weights (bundle camera order).
+
+        Raises:
+            BundleError: The bundle has no feature-distance estimator, or not for this task.
+        """
+        doc = self.meta.get("featdist") or {}
+        if not doc or not hasattr(self.estimator, "feature_distance"):
+            raise BundleError(f"{self.path / BUNDLE_JSON}: no feature-distance estimator (field 'featdist'); "
+                              "calibrate with featdist.enabled=true and export again")
+        if task not in doc["tasks"]:
+            raise BundleError(f"{self.path / BUNDLE_JSON}: no featdist threshold for task {task!r}; "
+                              f"calibrated tasks: {sorted(doc['tasks'])}")
+        return doc["tasks"][task]
+
     def scheduler_config(self, **overrides: Any) -> SchedulerConfig:
         """The recorded scheduler parameters with ``overrides``; another ``name`` than the recorded one
         first applies that scheduler's preset as recorded at export (``bundle.json["scheduler_presets"]``,
-        from ``conf/scheduler/<name>.yaml``: RTC's d and g, a fixed gap's g)."""
-        fields = {f.name for f in dataclasses.fields(SchedulerConfig)}
-        params = {k: v for k, v in self.meta["scheduler"].items() if k in fields}
-        name = overrides.get("name", params.get("name"))
-        if name != params.get("name"):
-            preset = self.meta.get("scheduler_presets", {}).get(name, {})
-            params.update({k: v for k, v in preset.items() if k in fields})
-        return SchedulerConfig(**{**params, **overrides})
+        from ``conf/scheduler/<name>.yaml``: RTC's d and g, a fixed gap's g;
+        :func:`eventvla.runtime.schedulers.with_preset`, the one place presets are applied)."""
+        return with_preset(self.meta["scheduler"], self.meta.get("scheduler_presets", {}), **overrides)
 
     @property
     def cameras(self) -> list[str]:

@@ -75,8 +75,16 @@ class ChunkResult:
 
 
 class Estimator(Protocol):
+    """What scores the scene against the anchor.
+
+    An estimator may set ``anchor_from_policy = False`` (class attribute; default True when absent):
+    its anchor is then always ``encode(observation)`` of the inference's observation, never the
+    policy's vision features (e.g. the sim's perturbation oracle, whose anchor is the request's time).
+    """
+
     def encode(self, observation: Any) -> Any:
-        """Anchor features of an observation (used when the policy returns none)."""
+        """Anchor features of an observation (used when the policy returns none, or always when the
+        estimator does not take the policy's)."""
 
     def score(self, anchor: Any, observation: Any) -> float:
         """Event score of ``observation`` against the anchor features."""
@@ -117,6 +125,7 @@ class Runtime:
         self._arrival_tick: int | None = None
         self._chunk_id: int | None = None  # the chunk the buffer's actions belong to
         self._last_action: np.ndarray | None = None
+        self.score_due = False
 
     @property
     def inference_running(self) -> bool:
@@ -124,18 +133,40 @@ class Runtime:
 
     def step(self, observation: Any) -> np.ndarray:
         """One control tick: the action to send now (float32 (action_dim,))."""
+        row = self.begin_tick(observation)
+        if self.score_due:
+            self.record_score(row, self.estimator.score(self._anchor, observation))
+        return self.finish_tick(observation, row)
+
+    # The tick in three parts, so that a caller stepping several runtimes in lockstep can score all of
+    # their observations in one batched estimator call (eventvla.sim.closed_loop); ``step`` is the
+    # three in a row and the only order they may run in.
+    def begin_tick(self, observation: Any) -> TickRecord:
+        """Tick order 1: advances the clock and joins an available chunk; sets :attr:`score_due`."""
         tick = self.clock.next_tick()
         row = TickRecord(tick=tick, chunk_id=None, held=False)
-        sched = self.scheduler
-
         if self._job is not None and self.clock.ready(self._job[0]):
             row.arrived = self._arrive(tick)
+        sched = self.scheduler
+        self.score_due = bool(sched.uses_estimator and self._job is None and self._arrival_tick is not None
+                              and (tick - self._arrival_tick) % sched.estimator_every == 0)
+        return row
 
-        if (sched.uses_estimator and self._job is None and self._arrival_tick is not None
-                and (tick - self._arrival_tick) % sched.estimator_every == 0):
-            row.score = float(self.estimator.score(self._anchor, observation))
-            sched.observe_score(row.score)
+    @property
+    def anchor(self) -> Any:
+        """The estimator's anchor features (of the chunk in execution's observation)."""
+        return self._anchor
 
+    def record_score(self, row: TickRecord, score: float) -> None:
+        """Tick order 2 (only when :attr:`score_due`): the estimator's score of this tick's observation."""
+        row.score = float(score)
+        self.scheduler.observe_score(row.score)
+
+    def finish_tick(self, observation: Any, row: TickRecord) -> np.ndarray:
+        """Tick order 3 and 4: maybe starts an inference, then executes (or holds) the next action."""
+        sched = self.scheduler
+        tick = row.tick
+        self.score_due = False
         if self._job is None:
             since = None if self._arrival_tick is None else tick - self._arrival_tick
             cause = sched.start_cause(steps_since_arrival=since, buffer_len=len(self.buffer),
@@ -181,7 +212,9 @@ class Runtime:
         self.accounting.arrive(rec, tick, overlap, dropped, job.wall_s)
         if self.scheduler.uses_estimator:
             # the anchor is the inference's own observation: cached from the policy's forward
-            self._anchor = result.features if result.features is not None else self.estimator.encode(observation)
+            from_policy = getattr(self.estimator, "anchor_from_policy", True)
+            self._anchor = (result.features if from_policy and result.features is not None
+                            else self.estimator.encode(observation))
         self._arrival_tick, self._chunk_id = tick, rec.chunk_id
         return rec.chunk_id
 
@@ -228,17 +261,72 @@ def run_episode(env: Any, runtime: Runtime, max_steps: int,
     Returns:
         EpisodeResult with ``summary`` (``Accounting.summary()``) and ``records`` (``to_dict()``).
     """
-    runtime.reset()
-    obs = env.reset()
-    actions = []
+    hooks = None if on_step is None else [on_step]
+    return run_episodes([env], [runtime], max_steps, on_step=hooks)[0]
+
+
+def score_all(runtimes: list[Runtime], observations: list[Any]) -> list[float]:
+    """The estimator scores of several runtimes' observations against their anchors: one batched call
+    per group of estimators that share a ``batch_key`` and have ``score_batch(anchors, observations)``
+    (e.g. ``eventvla.runtime.api.BundleEstimator``), one ``score`` call each otherwise."""
+    scores: list[float | None] = [None] * len(runtimes)
+    groups: dict[Any, list[int]] = {}
+    for i, rt in enumerate(runtimes):
+        key = getattr(rt.estimator, "batch_key", None)
+        if key is None or not hasattr(rt.estimator, "score_batch"):
+            scores[i] = float(rt.estimator.score(rt.anchor, observations[i]))
+        else:
+            groups.setdefault(key, []).append(i)
+    for idx in groups.values():
+        est = runtimes[idx[0]].estimator
+        for i, value in zip(idx, est.score_batch([runtimes[i].anchor for i in idx], [observations[i] for i in idx]),
+                            strict=True):
+            scores[i] = float(value)
+    return scores
+
+
+def run_episodes(envs: list[Any], runtimes: list[Runtime], max_steps: int,
+                 on_step: list[Callable[[int, Any, np.ndarray], None] | None] | None = None) -> list[EpisodeResult]:
+    """Drives several environments in lockstep, each with its own runtime, for at most ``max_steps`` ticks.
+
+    Every tick each runtime not yet done runs the tick order of :meth:`Runtime.step`, but the
+    estimator scores of all runtimes due to score are computed together (:func:`score_all`), so
+    that a batching estimator answers them in one forward; policies that batch their requests
+    (``eventvla.runtime.api.BatchedPolicy``) likewise answer every request of a tick together. An
+    environment that is ``done`` stops; the others go on. With one environment this is
+    :func:`run_episode`.
+
+    Args:
+        envs, runtimes: One runtime per environment (each is reset here).
+        max_steps: Tick limit of every episode.
+        on_step: Per environment, ``on_step(tick, obs, action)`` after each of its ticks (or None).
+    """
+    hooks = on_step or [None] * len(envs)
+    for rt in runtimes:
+        rt.reset()
+    obs = [env.reset() for env in envs]
+    actions: list[list[np.ndarray]] = [[] for _ in envs]
+    active = list(range(len(envs)))
     for tick in range(max_steps):
-        action = runtime.step(obs)
-        actions.append(action)
-        obs = env.step(action)
-        if on_step is not None:
-            on_step(tick, obs, action)
-        if getattr(env, "done", False):
+        if not active:
             break
-    records = runtime.accounting.to_dict()
-    return EpisodeResult(summary=records["summary"], records=records,
-                         actions=np.asarray(actions, np.float32), steps=len(actions))
+        rows = {i: runtimes[i].begin_tick(obs[i]) for i in active}
+        due = [i for i in active if runtimes[i].score_due]
+        for i, score in zip(due, score_all([runtimes[i] for i in due], [obs[i] for i in due]), strict=True):
+            runtimes[i].record_score(rows[i], score)
+        still = []
+        for i in active:
+            action = runtimes[i].finish_tick(obs[i], rows[i])
+            actions[i].append(action)
+            obs[i] = envs[i].step(action)
+            if hooks[i] is not None:
+                hooks[i](tick, obs[i], action)
+            if not getattr(envs[i], "done", False):
+                still.append(i)
+        active = still
+    out = []
+    for i, rt in enumerate(runtimes):
+        records = rt.accounting.to_dict()
+        out.append(EpisodeResult(summary=records["summary"], records=records,
+                                 actions=np.asarray(actions[i], np.float32), steps=len(actions[i])))
+    return out

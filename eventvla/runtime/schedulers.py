@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 from eventvla.runtime.blending import MergeRule
 from eventvla.runtime.trigger import EventTrigger
@@ -204,6 +204,19 @@ def build_scheduler(cfg: SchedulerConfig, threshold: float | None = None) -> Chu
         return ChunkScheduler("rtc", gap_steps=cfg.gap_steps, merge_rule="drop_elapsed", guided=True,
                               execution_horizon=horizon_s, **common)
     raise ValueError(f"unknown scheduler {cfg.name!r}; expected one of {SCHEDULER_NAMES}")
+
+
+def with_preset(params: dict[str, Any], presets: dict[str, dict[str, Any]], **overrides: Any) -> SchedulerConfig:
+    """The one place a scheduler preset is applied: ``params`` (e.g. a bundle's recorded scheduler),
+    then, when ``overrides`` names another scheduler, that scheduler's preset from ``presets`` (RTC's d
+    and g, a fixed gap's g), then ``overrides``. Unknown fields of ``params`` and presets are ignored.
+    """
+    fields = {f.name for f in dataclasses.fields(SchedulerConfig)}
+    out = {k: v for k, v in params.items() if k in fields}
+    name = overrides.get("name", out.get("name"))
+    if name != out.get("name"):
+        out.update({k: v for k, v in presets.get(name, {}).items() if k in fields})
+    return SchedulerConfig(**{**out, **overrides})
 
 
 def scheduler_params(cfg: SchedulerConfig) -> dict:

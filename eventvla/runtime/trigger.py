@@ -72,3 +72,37 @@ def consecutive_exceedances(scores: Iterable[float], threshold: float, count: in
     """
     trigger = EventTrigger(threshold, count)
     return [i for i, s in enumerate(scores) if trigger.update(s)]
+
+
+def detection_delays(triggers: Iterable[int], perturbations: Iterable[int], end: int,
+                     reanchors: Iterable[int] | None = None) -> list[dict]:
+    """Per perturbation p (a tick or frame index): the steps to the first trigger at or after p and
+    before the next perturbation (None: missed), and likewise to the first new anchor of any cause.
+
+    The one definition of a detection, shared by the offline calibration (frames of recorded
+    episodes) and the closed-loop trials (control ticks).
+
+    Args:
+        triggers: Steps at which an event was declared (an inference started with cause ``event``).
+        perturbations: Steps at which the scene changed.
+        end: One past the last step (the window of the last perturbation ends there).
+        reanchors: Steps at which any inference started (None: not reported).
+    """
+    trig, anchors = sorted(int(t) for t in triggers), sorted(int(a) for a in (reanchors or []))
+    bounds = [*sorted(int(p) for p in perturbations), int(end)]
+    out = []
+    for p, nxt in zip(bounds[:-1], bounds[1:], strict=True):
+        first = next((t for t in trig if p <= t < nxt), None)
+        row = {"perturbation": p, "trigger_delay": None if first is None else first - p}
+        if reanchors is not None:
+            anchor = next((a for a in anchors if p <= a < nxt), None)
+            row["reanchor_delay"] = None if anchor is None else anchor - p
+        out.append(row)
+    return out
+
+
+def false_triggers(triggers: Iterable[int], perturbations: Iterable[int], end: int) -> tuple[int, int]:
+    """``(triggers, steps)`` of the static part of an episode: the steps before its first perturbation
+    (all of it when nothing moved) and the triggers declared in them, all of which are false."""
+    first = min((int(p) for p in perturbations), default=int(end))
+    return sum(1 for t in triggers if int(t) < first), min(first, int(end))

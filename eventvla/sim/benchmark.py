@@ -8,7 +8,10 @@ of the trial files, so the same seeds give the same tables whatever the machine 
 
 Outputs (``output_dir``): ``table2.csv|md`` (Task 1 stage-wise and full-task success, static and
 dynamic obstacle, the layout of the paper's Table II), ``task2.csv|md`` (moving-target success),
-``smoothness.csv|md``, ``results.json``, ``figures/aggregate.png``, ``figures/execution_horizon.png``,
+``smoothness.csv|md``, ``detection.csv|md`` (per estimator method and setting: perturbations detected,
+delay to the first trigger, false triggers per static minute), ``results.json`` (every rate with its
+Wilson 95 % interval, ``ci95``), ``figures/aggregate.png``, ``figures/success.png`` (full-task success
+per setting with the intervals as error bars), ``figures/execution_horizon.png``,
 ``config.yaml``, ``run_info.json`` (wall times: the one non-deterministic file), ``_SUCCESS``.
 
 Usage:
@@ -36,6 +39,7 @@ from eventvla.sim.trials import (
     run_jobs,
     success_summary,
 )
+from eventvla.stats import format_rate
 
 STAGE_LABELS = {"pick": "Pick", "avoid": "Avoid", "place": "Place", "full": "Full"}
 
@@ -69,9 +73,10 @@ class BenchmarkConfig(TrialSettings):
 
 
 def _pct(cell: dict | None, stage: str) -> str:
-    if not cell or cell[stage]["rate"] is None:
+    """``"50 [30-70]"``: the stage's success in % and its Wilson 95 % interval (``-`` without trials)."""
+    if not cell or not cell.get("trials"):
         return "-"
-    return f"{100 * cell[stage]['rate']:.0f}"
+    return format_rate(cell[stage]["success"], cell["trials"])
 
 
 def _table(header: list[str], rows: list[list[str]]) -> tuple[str, str]:
@@ -109,6 +114,9 @@ def tables(cells: dict[str, dict[str, dict]], methods: list[str],
         rows = [[label(m)] + [_pct(cells[m].get(s), "full") for s in t2] + [str(_trials(cells[m], t2))]
                 for m in methods]
         out["task2"] = _table([first] + [f"{names[s]} success (%)" for s in t2] + ["Trials"], rows)
+    det = detection_table(cells, methods, chunk_source)
+    if det is not None:
+        out["detection"] = det
     keys = ("mean_jerk", "max_jerk", "mean_jump", "max_jump", "executed_per_chunk", "inferences", "events")
     rows = []
     for m in methods:
@@ -118,6 +126,34 @@ def tables(cells: dict[str, dict[str, dict]], methods: list[str],
                                 "Max transition jump", "Executed actions per chunk", "Inferences per trial",
                                 "Events per trial"], rows)
     return out
+
+
+def _fmt(value: float | None, spec: str = ".2f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def detection_table(cells: dict[str, dict[str, dict]], methods: list[str],
+                    chunk_source: str = "policy") -> tuple[str, str] | None:
+    """Per (estimator method, setting): perturbations detected (rate and Wilson 95 % interval), the
+    delay from a perturbation to its first trigger (median and P90, s), and false triggers per static
+    minute in closed loop; None when no method has an estimator."""
+    rows = []
+    for m in methods:
+        for setting, cell in cells[m].items():
+            d = cell.get("detection")
+            if not d:
+                continue
+            detected = "-" if not d["perturbations"] else \
+                f"{d['detected']}/{d['perturbations']} ({format_rate(d['detected'], d['perturbations'])} %)"
+            rows.append([method_label(m, chunk_source), setting, str(cell["trials"]), detected,
+                         _fmt(d["delay_s_median"]), _fmt(d["delay_s_p90"]),
+                         f"{d['false_triggers']} in {d['static_minutes']:.1f} min",
+                         _fmt(d["false_triggers_per_static_minute"], ".1f")])
+    if not rows:
+        return None
+    first = "Method" if chunk_source == "policy" else f"Method [{chunk_source} chunks]"
+    return _table([first, "Setting", "Trials", "Perturbations detected", "Delay median (s)", "Delay P90 (s)",
+                   "False triggers (static time)", "False triggers / static min"], rows)
 
 
 def _trials(cells: dict, settings: list[str]) -> int:
@@ -198,6 +234,8 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     atomic_write_json(out / "results.json", results)
     figures.aggregate_bars(cells, list(cfg.methods), list(cfg.settings), out / "figures" / "aggregate.png",
                            chunk_source=cfg.chunk_source)
+    figures.success_bars(cells, list(cfg.methods), list(cfg.settings), out / "figures" / "success.png",
+                         chunk_source=cfg.chunk_source)
     trial = cfg.horizon_trial if cfg.horizon_trial >= 0 else _telling_trial(by_cell, cfg)
     horizon = {m: by_cell[(m, cfg.horizon_setting)][min(trial, cfg.trials - 1)]
                for m in cfg.methods if (m, cfg.horizon_setting) in by_cell}

@@ -31,7 +31,7 @@ import numpy as np
 
 from eventvla.errors import InputError
 from eventvla.io import rounded
-from eventvla.sim.methods import ORACLE_METHODS, SETTINGS, STAGES, check_names, scheduler_for
+from eventvla.sim.methods import METHOD_TRIGGERS, ORACLE_METHODS, SETTINGS, STAGES, check_names, scheduler_for
 
 TRIAL_FORMAT = "eventvla.replay_trial/1"
 
@@ -82,12 +82,14 @@ class AsRecorded:
         from types import SimpleNamespace
 
         from eventvla.ingest.messages import decode_image
+        from eventvla.sim.frames import mapped
         from eventvla.sim.record import jpeg_bytes
 
-        images = {cam: decode_image(SimpleNamespace(format="jpeg", data=jpeg_bytes(img, self.quality)),
-                                    "sensor_msgs/msg/CompressedImage", self.size_hw)[0]
-                  for cam, img in obs.images.items()}
-        return dataclasses.replace(obs, images=images)
+        def as_recorded(img: np.ndarray) -> np.ndarray:
+            return decode_image(SimpleNamespace(format="jpeg", data=jpeg_bytes(img, self.quality)),
+                                "sensor_msgs/msg/CompressedImage", self.size_hw)[0]
+
+        return dataclasses.replace(obs, images=mapped(obs.images, as_recorded))  # lazy when the world is
 
     def reset(self) -> Any:
         return self._convert(self.world.reset())
@@ -160,8 +162,30 @@ class Replayer:
             delay_steps: Simulated inference delay d (None: the method's own).
             video, video_path: Write the trial's mp4 there (scene camera + score strip).
         """
-        from eventvla.runtime.api import Controller, policy_callable
-        from eventvla.runtime.loop import run_episode
+        return self.run_trials(method, setting, [trial], seed, time_limit_s, delay_steps, video, [video_path])[0]
+
+    def run_trials(self, method: str, setting: str, trials: list[int], seed: int = 0, time_limit_s: float = 12.0,
+                   delay_steps: int | None = None, video: VideoOptions | None = None,
+                   video_paths: list[Path | str | None] | None = None) -> list[dict[str, Any]]:
+        """Runs several trials of one method and setting in lockstep and returns their records.
+
+        Each trial has its own world, runtime and seeded flow noise; the worlds step together, and on
+        each tick the policy requests of every trial are answered in one batched forward
+        (:class:`eventvla.runtime.api.BatchedPolicy`) and the estimator scores in one batched call
+        (:func:`eventvla.runtime.loop.run_episodes`). Cameras render only when read
+        (:mod:`eventvla.sim.frames`). A trial's record equals its own :meth:`run_trial` to float
+        tolerance (batched matrix products may round differently).
+
+        Args:
+            trials: Trial indices; trial i uses world and flow-noise seed ``seed + i``.
+            video_paths: Per trial, where to write its mp4 (None: no video).
+            (the rest as :meth:`run_trial`)
+        """
+        from contextlib import ExitStack
+
+        from eventvla.runtime.api import BatchedPolicy, BundleEstimator, Controller
+        from eventvla.runtime.loop import run_episodes
+        from eventvla.runtime.schedulers import build_scheduler
         from eventvla.sim.expert import ORACLE_THRESHOLD, ExpertChunks, PerturbationOracle
         from eventvla.sim.video import write_trial_video
         from eventvla.sim.world import World, WorldConfig
@@ -169,48 +193,79 @@ class Replayer:
         check_names([method], [setting])
         task, condition = SETTINGS[setting]
         sched = scheduler_for(self.bundle, method, delay_steps)
-        trial_seed = int(seed) + int(trial)
         oracle = method in ORACLE_METHODS
-        frames: list[np.ndarray] = []
+        trigger = METHOD_TRIGGERS.get(method, "decoder")
         max_steps = int(round(time_limit_s * sched.control_hz))
-        wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
-                           seed=trial_seed, time_limit_s=time_limit_s)
-        with World(wcfg) as world:
-            env = AsRecorded(world, self.image_size) if self.render_size else world
-            policy: Any = self.policy
-            if self.chunk_source == "expert":
-                policy = ExpertChunks(world, sched.horizon, seed=trial_seed)
-                env = policy.watch(env)
-            elif oracle:  # the oracle's anchor is the request's time, not the policy's vision features
-                policy = _without_features(policy_callable(self.policy, seed=trial_seed, task=task))
-            ctl = Controller(self.bundle, policy, scheduler=sched, task=task, clock="sim", seed=trial_seed,
-                             estimator=PerturbationOracle(world) if oracle else None,
-                             threshold=ORACLE_THRESHOLD if oracle else None)
-            threshold = ctl.runtime.scheduler.threshold
-            if video_path is not None:
-                def on_step(_tick: int, obs: Any, _action: np.ndarray) -> None:
-                    frames.append(obs.images["front"])
-            else:
-                on_step = None
-            with ctl:
-                result = run_episode(env, ctl.runtime, max_steps=max_steps, on_step=on_step)
-            stages, stage_times = world.stages(), world.stage_times()
-            perturbations = [p.to_json() for p in world.perturbations]
-            done, contact, sim_t = bool(world.done), bool(world.obstacle_contact), world.t
+        video_paths = list(video_paths or [None] * len(trials))
+        batcher = None
+        # one estimator for every trial of the group (its scores batch; eventvla.runtime.loop.score_all)
+        bundle_estimator = BundleEstimator(self.bundle, trigger=trigger, task=task) \
+            if sched.name == "event" and not oracle else None
+        if self.chunk_source == "policy":
+            probe = build_scheduler(sched, threshold=0.0 if sched.name == "event" else None)
+            handle = self.policy.rtc(enabled=True, execution_horizon=probe.execution_horizon) if probe.guided \
+                else self.policy
+            batcher = BatchedPolicy(handle, task)
+        with ExitStack() as stack:
+            worlds, envs, controllers, frames, hooks = [], [], [], [], []
+            for trial in trials:
+                trial_seed = int(seed) + int(trial)
+                wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
+                                   seed=trial_seed, time_limit_s=time_limit_s)
+                world = stack.enter_context(World(wcfg, lazy_images=True))
+                env = AsRecorded(world, self.image_size) if self.render_size else world
+                # (the oracle's anchor is the request's time: it declares anchor_from_policy = False)
+                estimator = PerturbationOracle(world) if oracle else bundle_estimator
+                if batcher is not None:
+                    policy: Any = batcher.policy_fn(trial_seed)
+                else:
+                    expert = ExpertChunks(world, sched.horizon, seed=trial_seed)
+                    env, policy = expert.watch(env), expert
+                    if bundle_estimator is not None and not oracle:
+                        policy = _with_anchor(expert, bundle_estimator)
+                ctl = stack.enter_context(Controller(
+                    self.bundle, policy, scheduler=sched, task=task, clock="sim", seed=trial_seed,
+                    estimator=estimator, threshold=ORACLE_THRESHOLD if oracle else None, trigger=trigger))
+                trial_frames: list[np.ndarray] = []
+                hooks.append(None if video_paths[len(frames)] is None else
+                             (lambda _t, obs, _a, into=trial_frames: into.append(obs.images["front"])))
+                worlds.append(world), envs.append(env), controllers.append(ctl), frames.append(trial_frames)
+            results = run_episodes(envs, [c.runtime for c in controllers], max_steps, on_step=hooks)
+            outcomes = [{"stages": w.stages(), "stage_times": w.stage_times(),
+                         "perturbations": [p.to_json() for p in w.perturbations], "done": bool(w.done),
+                         "contact": bool(w.obstacle_contact), "sim_t": w.t} for w in worlds]
+        out = []
+        for trial, ctl, result, outcome, trial_frames, path in zip(trials, controllers, results, outcomes, frames,
+                                                                   video_paths, strict=True):
+            record = self._record(method, setting, trial, seed, time_limit_s, sched, ctl, result, outcome,
+                                  "perturbation_oracle" if oracle else f"bundle:{trigger}")
+            if path is not None and trial_frames:
+                write_trial_video(path, trial_frames, record, video or VideoOptions(enabled=True))
+            out.append(record)
+        return out
+
+    def _record(self, method: str, setting: str, trial: int, seed: int, time_limit_s: float, sched: Any, ctl: Any,
+                result: Any, outcome: dict, estimator: str) -> dict[str, Any]:
+        """A trial's JSON-able record (data/README.md): no wall-clock quantity, so the same seeds give
+        byte-identical JSON on any machine."""
+        task, condition = SETTINGS[setting]
+        threshold = ctl.runtime.scheduler.threshold
         records = result.records
         chunks = [{k: v for k, v in c.items() if k != "inference_s"} for c in records["chunks"]]
         summary = {k: v for k, v in records["summary"].items() if k != "mean_inference_s"}
         ticks = records["ticks"]
+        stages = outcome["stages"]
         record = {
             "format": TRIAL_FORMAT, "method": method, "setting": setting, "task": task, "condition": condition,
-            "chunk_source": self.chunk_source, "trial": int(trial), "seed": trial_seed,
-            "time_limit_s": float(time_limit_s), "scheduler": {**dataclasses.asdict(sched), "execution_horizon": ctl.runtime.scheduler.execution_horizon},
-            "estimator": None if threshold is None else ("perturbation_oracle" if oracle else "bundle"),
+            "chunk_source": self.chunk_source, "trial": int(trial), "seed": int(seed) + int(trial),
+            "time_limit_s": float(time_limit_s),
+            "scheduler": {**dataclasses.asdict(sched), "execution_horizon": ctl.runtime.scheduler.execution_horizon},
+            "estimator": None if threshold is None else estimator,
             "threshold": threshold,
             "policy_matches_bundle": self.policy_matches_bundle,
-            "stages": {k: bool(stages[k]) for k in STAGES}, "stage_times": stage_times,
-            "obstacle_contact": contact, "done": done, "steps": result.steps, "sim_time_s": sim_t,
-            "perturbations": perturbations,
+            "stages": {k: bool(stages[k]) for k in STAGES}, "stage_times": outcome["stage_times"],
+            "obstacle_contact": outcome["contact"], "done": outcome["done"], "steps": result.steps,
+            "sim_time_s": outcome["sim_t"], "perturbations": outcome["perturbations"],
             "accounting": summary,
             "smoothness": {**smoothness(result.actions, sched.control_hz),
                            "mean_jump": summary["jump"]["mean"], "max_jump": summary["jump"]["max"]},
@@ -219,14 +274,17 @@ class Replayer:
                       "chunk_id": [t["chunk_id"] for t in ticks], "held": [t["held"] for t in ticks]},
             "actions": result.actions,
         }
-        record = rounded(record)
-        if video_path is not None and frames:
-            write_trial_video(video_path, frames, record, video or VideoOptions(enabled=True))
-        return record
+        return rounded(record)
 
 
-def _without_features(policy_fn: Any) -> Any:
+def _with_anchor(policy_fn: Any, estimator: Any) -> Any:
+    """The expert's chunks carry no vision features: encode the request's observation in its own tick
+    (its lazy frames are gone by the arrival), the same anchor the runtime would encode at the arrival."""
+
     def call(request: Any) -> Any:
-        return dataclasses.replace(policy_fn(request), features=None)
+        result = policy_fn(request)
+        if result.features is None:
+            result = dataclasses.replace(result, features=estimator.encode(request.observation))
+        return result
 
     return call

@@ -128,6 +128,9 @@ class PerturbationOracle:
     triggers again, as a learned estimator comparing images with the anchor would.
     """
 
+    #: The anchor is the request's time, not the policy's vision features (eventvla.runtime.loop.Estimator).
+    anchor_from_policy = False
+
     def __init__(self, world: Any):
         self.world = world
 

@@ -2,6 +2,8 @@
 
 * :func:`aggregate_bars`: the aggregate stacked bar: per method, the full-task success of each
   setting stacked (0..100 % per setting), as in the paper's aggregate figure.
+* :func:`success_bars`: full-task success per method, one panel per setting, with the Wilson 95 %
+  interval of each rate as its error bar.
 * :func:`execution_horizon`: executed actions per chunk over time, one trial per method (the
   paper's execution-horizon figure); event-triggered chunks are marked.
 
@@ -45,6 +47,38 @@ def aggregate_bars(cells: dict[str, dict[str, dict]], methods: list[str], settin
     ax.set_ylim(0, max(10.0, max(bottom, default=0.0)) * 1.25)
     ax.legend(fontsize=7, loc="upper left", ncol=2)
     ax.set_title(f"Aggregate full-task success ({chunk_source} chunks)", fontsize=9)
+    return save_png(fig, path)
+
+
+def success_bars(cells: dict[str, dict[str, dict]], methods: list[str], settings: list[str],
+                 path: Path | str, chunk_source: str = "policy") -> Path:
+    """Full-task success (%) per method, one panel per setting, each bar with its Wilson 95 % interval
+    as the error bar and its value on top (trials per cell in the panel title)."""
+    from eventvla.sim.methods import method_label
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(settings), figsize=(max(4.0, 0.45 * len(methods) + 1.2) * len(settings), 3.6),
+                             sharey=True, squeeze=False)
+    for ax, s in zip(axes[0], settings, strict=True):
+        rates, lo, hi, trials = [], [], [], set()
+        for m in methods:
+            cell = cells[m].get(s, {})
+            full = cell.get("full", {})
+            rate, ci = full.get("rate"), full.get("ci95")
+            trials.add(cell.get("trials", 0))
+            rates.append(100.0 * (rate or 0.0))
+            lo.append(100.0 * ((rate or 0.0) - ci[0]) if ci else 0.0)
+            hi.append(100.0 * (ci[1] - (rate or 0.0)) if ci else 0.0)
+        bars = ax.bar(range(len(methods)), rates, yerr=[lo, hi], capsize=2, color=SETTING_COLOURS.get(s),
+                      error_kw={"elinewidth": 0.8, "ecolor": "#333333"})
+        ax.bar_label(bars, labels=[f"{r:.0f}" for r in rates], fontsize=6, padding=1)
+        ax.set_xticks(range(len(methods)), [method_label(m, chunk_source) for m in methods], rotation=40,
+                      ha="right", fontsize=7)
+        n = "/".join(str(t) for t in sorted(trials))
+        ax.set_title(f"{SETTING_LABELS.get(s, s)} ({n} trials)", fontsize=8)
+        ax.set_ylim(0, 105)
+    axes[0, 0].set_ylabel("full-task success (%), Wilson 95 % interval", fontsize=8)
+    fig.suptitle(f"Full-task success per setting ({chunk_source} chunks)", fontsize=9)
     return save_png(fig, path)
 
 

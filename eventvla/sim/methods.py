@@ -1,8 +1,10 @@
 """The names of the simulated comparison: methods, settings, stages, chunk sources.
 
 A *method* is one of the paper's schedulers with its preset: the parameters come from
-``conf/scheduler/<name>.yaml`` (the one source of each preset, e.g. RTC's d = 8, g = 20), and a
-method adds only what tells it apart (the fixed gaps' ``gap_steps``). A *setting* is a task and
+``conf/scheduler/<name>.yaml`` (the one source of each preset, e.g. RTC's d = 8, g = 20; in a trial
+as the bundle recorded it at export), and a method adds only what tells it apart (the fixed gaps'
+``gap_steps``; the event methods' trigger). Presets are applied in one place,
+:func:`eventvla.runtime.schedulers.with_preset`. A *setting* is a task and
 a perturbation condition of the world. Replay, benchmark, figures and the report read these names
 from here.
 
@@ -29,15 +31,20 @@ _METHOD_PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
     "gap25": ("fixed_gap", {"gap_steps": 25}),
     "gap45": ("fixed_gap", {"gap_steps": 45}),
     "event": ("event", {}),
+    # the event scheduler on the training-free trigger: the distance of the policy's own vision
+    # features from the anchor's, with its own per-task P90 and cameras (eventvla.events.featdist)
+    "event_featdist": ("event", {}),
     # the event scheduler triggered by the world's own perturbation messages (an upper bound of the
     # learned estimator; eventvla.sim.expert.PerturbationOracle)
     "event_oracle": ("event", {}),
 }
 #: Methods whose estimator is the world's perturbation oracle instead of the bundle's decoder.
 ORACLE_METHODS: tuple[str, ...] = ("event_oracle",)
+#: The bundle trigger of each event method but the oracle (``Controller(trigger=...)``).
+METHOD_TRIGGERS: dict[str, str] = {"event": "decoder", "event_featdist": "featdist"}
 METHOD_LABELS = {"sync": "Synchronous", "dynamicvla": "DynamicVLA", "rtc": "RTC", "gap0": "Fixed g=0",
                  "gap5": "Fixed g=5", "gap25": "Fixed g=25", "gap45": "Fixed g=45", "event": "Ours (event)",
-                 "event_oracle": "Event oracle"}
+                 "event_featdist": "Event, feature distance", "event_oracle": "Event oracle"}
 #: Where a chunk comes from: the fine-tuned policy, or the scripted teleoperator (eventvla.sim.expert).
 CHUNK_SOURCES: tuple[str, ...] = ("policy", "expert")
 #: The paper's three evaluation settings, and Task 2 without the plate moving: (task, condition).
@@ -63,10 +70,18 @@ def _preset(name: str) -> dict[str, Any]:
 
 
 def method_preset(method: str) -> dict[str, Any]:
-    """The ``SchedulerConfig`` fields of ``method``: its scheduler's preset with the method's own fields."""
+    """The ``SchedulerConfig`` fields of ``method`` without a bundle: the schema's defaults with its
+    scheduler's preset from ``conf/scheduler/`` and the method's own fields."""
+    import dataclasses
+
+    from eventvla.config import scheduler_presets
+    from eventvla.runtime.schedulers import SchedulerConfig, with_preset
+
     check_names([method], [])
     scheduler, own = _METHOD_PRESETS[method]
-    return {**_preset(scheduler), **own}
+    _preset(scheduler)  # a missing preset file is named
+    defaults = dataclasses.asdict(SchedulerConfig(name=""))
+    return dataclasses.asdict(with_preset(defaults, scheduler_presets(), name=scheduler, **own))
 
 
 #: The methods, in the paper's table order (their scheduler fields: :func:`method_preset`).
@@ -95,8 +110,11 @@ def check_names(methods: list[str] | tuple[str, ...], settings: list[str] | tupl
 
 
 def scheduler_for(bundle: Any, method: str, delay_steps: int | None = None):
-    """The ``SchedulerConfig`` of ``method``: the bundle's recorded parameters with the method's preset."""
-    overrides = method_preset(method)
+    """The ``SchedulerConfig`` of ``method``: the bundle's recorded parameters with its scheduler's
+    preset as the bundle recorded it (``Bundle.scheduler_config``) and the method's own fields."""
+    check_names([method], [])
+    scheduler, own = _METHOD_PRESETS[method]
+    overrides = {"name": scheduler, **own}
     if delay_steps is not None:
         overrides["delay_steps"] = int(delay_steps)
     return bundle.scheduler_config(**overrides)

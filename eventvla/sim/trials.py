@@ -27,10 +27,10 @@ import numpy as np
 
 from eventvla.io import rounded
 from eventvla.sim.closed_loop import Replayer, ReplayError, VideoOptions
-from eventvla.sim.methods import SETTINGS, STAGES
+from eventvla.sim.methods import METHOD_TRIGGERS, SETTINGS, STAGES
 
-__all__ = ["ReplayError", "TrialJob", "TrialSettings", "VideoOptions", "fingerprint", "pending", "run_jobs",
-           "success_summary", "trial_path", "write_summary"]
+__all__ = ["ReplayError", "TrialJob", "TrialSettings", "VideoOptions", "detection_summary", "fingerprint", "pending",
+           "run_jobs", "success_summary", "trial_detection", "trial_path", "write_summary"]
 
 RESULTS_FORMAT = "eventvla.benchmark/1"
 
@@ -61,6 +61,9 @@ class TrialSettings:
         noise_scale: Scale of the policy's flow noise (``PolicyHandle.noise_scale``): 1 = pi05's standard
             normal sampling; 0 = the deterministic flow from zero noise (measured in the README).
         video: The optional mp4s (the first ``video.trials`` trials of each cell).
+        batch_trials: Trials of one (method, setting) run in lockstep in one process, their policy
+            requests and estimator scores batched (``Replayer.run_trials``); 1 = one trial at a time.
+            A trial's record does not depend on it beyond float rounding.
         overwrite: Recompute trials that already have a JSON (else they are skipped: resume).
     """
 
@@ -76,6 +79,7 @@ class TrialSettings:
     render_size: int = 128
     noise_scale: float = 1.0
     video: VideoOptions = dataclasses.field(default_factory=VideoOptions)
+    batch_trials: int = 20
     overwrite: bool = False
 
 
@@ -114,12 +118,18 @@ def fingerprint(cfg: TrialSettings) -> str:
 
 
 def _check_thresholds(cfg: TrialSettings, jobs: list[TrialJob]) -> None:
-    """The event method needs each setting's task calibrated in the bundle: fail before any worker starts."""
-    tasks = bundle_meta(cfg).get("thresholds", {}).get("tasks", {})
-    missing = sorted({SETTINGS[j.setting][0] for j in jobs if j.method == "event"} - set(tasks))
-    if missing:
-        raise ReplayError(f"{Path(cfg.bundle_dir) / 'bundle.json'}: no event threshold for task(s) {missing} "
-                          f"(calibrated: {sorted(tasks)}); calibrate them or drop method 'event' for those settings")
+    """The event methods need each setting's task calibrated in the bundle (the decoder's thresholds for
+    ``event``, the feature distance's for ``event_featdist``): fail before any worker starts."""
+    meta = bundle_meta(cfg)
+    calibrated = {"decoder": meta.get("thresholds", {}).get("tasks", {}),
+                  "featdist": (meta.get("featdist") or {}).get("tasks", {})}
+    for method, trigger in METHOD_TRIGGERS.items():
+        tasks = calibrated[trigger]
+        missing = sorted({SETTINGS[j.setting][0] for j in jobs if j.method == method} - set(tasks))
+        if missing:
+            raise ReplayError(f"{Path(cfg.bundle_dir) / 'bundle.json'}: no {trigger} threshold for task(s) {missing} "
+                              f"(calibrated: {sorted(tasks)}); calibrate them (featdist.enabled=true for "
+                              f"event_featdist) and export again, or drop method '{method}' for those settings")
 
 
 def pending(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: str) -> list[TrialJob]:
@@ -151,62 +161,133 @@ def _init_worker(cfg: TrialSettings) -> None:
                                    noise_scale=cfg.noise_scale)
 
 
-def _run_one(cfg: TrialSettings, out_dir: Path, job: TrialJob, digest: str) -> Path:
-    """Runs one trial in this process (its Replayer loaded once) and writes its JSON atomically."""
+def _run_group(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: str) -> list[Path]:
+    """Runs trials of one (method, setting) in lockstep in this process (its Replayer loaded once) and
+    writes each trial's JSON atomically."""
     from eventvla.io import atomic_write_text
 
-    video = None
-    if cfg.video.enabled and job.trial < cfg.video.trials:
-        video = trial_path(out_dir / "videos", job.method, job.setting, job.trial, "mp4")
-    record = _WORKER["replayer"].run_trial(job.method, job.setting, job.trial, seed=cfg.seed,
-                                           time_limit_s=cfg.time_limit_s, delay_steps=cfg.delay_steps,
-                                           video=cfg.video, video_path=video)
-    record["fingerprint"] = digest
-    path = trial_path(out_dir / "trials", job.method, job.setting, job.trial)
-    return atomic_write_text(path, json.dumps(record, sort_keys=True) + "\n")
+    method, setting = jobs[0].method, jobs[0].setting
+    videos = [trial_path(out_dir / "videos", j.method, j.setting, j.trial, "mp4")
+              if cfg.video.enabled and j.trial < cfg.video.trials else None for j in jobs]
+    records = _WORKER["replayer"].run_trials(method, setting, [j.trial for j in jobs], seed=cfg.seed,
+                                             time_limit_s=cfg.time_limit_s, delay_steps=cfg.delay_steps,
+                                             video=cfg.video, video_paths=videos)
+    paths = []
+    for job, record in zip(jobs, records, strict=True):
+        record["fingerprint"] = digest
+        path = trial_path(out_dir / "trials", job.method, job.setting, job.trial)
+        paths.append(atomic_write_text(path, json.dumps(record, sort_keys=True) + "\n"))
+    return paths
+
+
+def lockstep_groups(jobs: list[TrialJob], size: int) -> list[list[TrialJob]]:
+    """The jobs cut into groups of at most ``size`` trials of the same (method, setting), in job order."""
+    if size < 1:
+        raise ValueError(f"config key 'batch_trials': {size}, expected >= 1")
+    cells: dict[tuple[str, str], list[TrialJob]] = {}
+    for job in jobs:
+        cells.setdefault((job.method, job.setting), []).append(job)
+    return [cell[i:i + size] for cell in cells.values() for i in range(0, len(cell), size)]
 
 
 def run_jobs(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], workers: int = 1) -> list[dict]:
-    """Runs the jobs without a trial file (in ``workers`` spawned processes), then loads all records.
+    """Runs the jobs without a trial file (in ``workers`` spawned processes, ``batch_trials`` of a cell in
+    lockstep), then loads all records.
 
     Raises:
-        ReplayError: an unreadable bundle, an uncalibrated task for ``event``, or a trial file made
-            with other settings.
+        ReplayError: an unreadable bundle, an uncalibrated task for an event method, or a trial file
+            made with other settings.
     """
     from tqdm import tqdm
 
     digest = fingerprint(cfg)
     _check_thresholds(cfg, jobs)
     todo = pending(cfg, out_dir, jobs, digest)
-    if todo and (workers <= 1 or len(todo) == 1):
+    groups = lockstep_groups(todo, cfg.batch_trials)
+    if groups and (workers <= 1 or len(groups) == 1):
         _init_worker(cfg)
-        for job in tqdm(todo, desc="trials", unit="trial"):
-            _run_one(cfg, out_dir, job, digest)
-    elif todo:
+        with tqdm(total=len(todo), desc="trials", unit="trial") as bar:
+            for group in groups:
+                _run_group(cfg, out_dir, group, digest)
+                bar.update(len(group))
+    elif groups:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         # spawn: forked torch/MuJoCo-EGL state is not safe to share
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                 initargs=(cfg,)) as pool:
-            futures = {pool.submit(_run_one, cfg, out_dir, job, digest): job for job in todo}
-            for fut in tqdm(as_completed(futures), total=len(futures), desc="trials", unit="trial"):
-                job = futures[fut]
+        with ProcessPoolExecutor(max_workers=min(workers, len(groups)), mp_context=ctx, initializer=_init_worker,
+                                 initargs=(cfg,)) as pool, tqdm(total=len(todo), desc="trials", unit="trial") as bar:
+            futures = {pool.submit(_run_group, cfg, out_dir, group, digest): group for group in groups}
+            for fut in as_completed(futures):
+                group = futures[fut]
                 try:
                     fut.result()
                 except Exception as err:
-                    raise RuntimeError(f"trial {job.method}/{job.setting}/{job.trial} failed: {err}") from err
+                    first = group[0]
+                    raise RuntimeError(f"trials {first.method}/{first.setting}/{[j.trial for j in group]} failed: "
+                                       f"{err}") from err
+                bar.update(len(group))
     return [json.loads(trial_path(out_dir / "trials", j.method, j.setting, j.trial).read_text()) for j in jobs]
 
 
+def trial_detection(record: dict) -> dict[str, Any] | None:
+    """What a trial's estimator did about the scene (None for a method without one).
+
+    A perturbation at sim time t is seen first by the observation of tick round(t * control_hz);
+    its detection delay is the ticks from there to the first ``event`` start before the next
+    perturbation (:func:`eventvla.runtime.trigger.detection_delays`; None = missed). Events before
+    the first perturbation (the whole trial in a static setting) are false triggers.
+    """
+    from eventvla.runtime.trigger import detection_delays, false_triggers
+
+    if record.get("estimator") is None:
+        return None
+    hz = float(record["scheduler"]["control_hz"])
+    started = record["ticks"]["started"]
+    triggers = [i for i, cause in enumerate(started) if cause == "event"]
+    perturbations = [int(round(p["t"] * hz)) for p in record["perturbations"]]
+    end = len(started)
+    rows = detection_delays(triggers, perturbations, end)
+    false, static_ticks = false_triggers(triggers, perturbations, end)
+    return {"perturbations": len(rows), "detected": sum(r["trigger_delay"] is not None for r in rows),
+            "delays_s": [r["trigger_delay"] / hz for r in rows if r["trigger_delay"] is not None],
+            "false_triggers": false, "static_s": static_ticks / hz, "events": len(triggers)}
+
+
+def detection_summary(records: list[dict]) -> dict[str, Any] | None:
+    """A cell's detection diagnostics: perturbations detected and missed (with the Wilson interval of
+    the detection rate), the delay from a perturbation to its first trigger, and false triggers per
+    static minute, in closed loop (:func:`trial_detection`); None for a method without an estimator."""
+    from eventvla.stats import wilson_interval
+
+    rows = [d for r in records if (d := trial_detection(r)) is not None]
+    if not rows:
+        return None
+    n = sum(d["perturbations"] for d in rows)
+    k = sum(d["detected"] for d in rows)
+    delays = [x for d in rows for x in d["delays_s"]]
+    false = sum(d["false_triggers"] for d in rows)
+    minutes = sum(d["static_s"] for d in rows) / 60.0
+    return {"perturbations": n, "detected": k, "missed": n - k, "detection_rate": k / n if n else None,
+            "detection_ci95": wilson_interval(k, n) if n else None,
+            "delay_s_median": float(np.median(delays)) if delays else None,
+            "delay_s_mean": float(np.mean(delays)) if delays else None,
+            "delay_s_p90": float(np.percentile(delays, 90)) if delays else None,
+            "false_triggers": false, "static_minutes": minutes,
+            "false_triggers_per_static_minute": false / minutes if minutes > 0 else None}
+
+
 def success_summary(records: list[dict]) -> dict[str, Any]:
-    """Stage-wise success counts and rates, and mean accounting/smoothness numbers, of some trials."""
+    """Stage-wise success counts, rates and Wilson 95 % intervals (``ci95``, fractions), mean
+    accounting/smoothness numbers and the detection diagnostics (:func:`detection_summary`) of some trials."""
+    from eventvla.stats import wilson_interval
+
     n = len(records)
     out: dict[str, Any] = {"trials": n}
     for stage in STAGES:
         k = sum(bool(r["stages"][stage]) for r in records)
-        out[stage] = {"success": k, "rate": k / n if n else None}
+        out[stage] = {"success": k, "rate": k / n if n else None, "ci95": wilson_interval(k, n)}
 
     def mean(values: list) -> float | None:
         values = [v for v in values if v is not None]
@@ -220,6 +301,7 @@ def success_summary(records: list[dict]) -> dict[str, Any]:
     out["executed_per_chunk"] = mean([a["executed_per_chunk"]["mean"] for a in acc])
     for key in ("mean_jerk", "max_jerk", "mean_jump", "max_jump"):
         out[key] = mean([r["smoothness"][key] for r in records])
+    out["detection"] = detection_summary(records)
     return rounded(out)
 
 

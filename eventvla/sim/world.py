@@ -123,10 +123,13 @@ class _Latches:
 class World:
     """The sim world of one episode (call :meth:`reset` before stepping)."""
 
-    def __init__(self, cfg: WorldConfig):
+    def __init__(self, cfg: WorldConfig, lazy_images: bool = False):
         import mujoco
 
         self.cfg = cfg
+        # render a camera only when the tick's observation is read (eventvla.sim.frames); pixels are
+        # the same, the physics does not depend on rendering
+        self.lazy_images = bool(lazy_images)
         self._mj = mujoco
         self.model = mujoco.MjModel.from_xml_string(scene_xml(cfg.image_size))
         self.data = mujoco.MjData(self.model)
@@ -362,12 +365,20 @@ class World:
         slow = np.linalg.norm(self.data.qvel[self._cube_v:self._cube_v + 3]) < 0.05
         return bool(on_plate and centred and low and slow)
 
+    def _render(self, cam: str) -> np.ndarray:
+        self._renderer.update_scene(self.data, camera=cam)
+        return self._renderer.render().copy()
+
     def _observe(self) -> Observation:
         state, vel = self._joint_state()
         images = {}
-        if self._renderer is not None:
-            for cam in CAMERAS:
-                self._renderer.update_scene(self.data, camera=cam)
-                images[cam] = self._renderer.render().copy()
+        if self._renderer is not None and self.lazy_images:
+            from eventvla.sim.frames import LazyFrames
+
+            steps = self.steps
+            images = LazyFrames({cam: (lambda c=cam: self._render(c)) for cam in CAMERAS},
+                                alive=lambda: self.steps == steps and self._renderer is not None)
+        elif self._renderer is not None:
+            images = {cam: self._render(cam) for cam in CAMERAS}
         setpoint = np.array([*self._ctrl[:3], self._ctrl[3] / FINGER_TRAVEL], dtype=np.float32)
         return Observation(images, state, vel, self.t, self.instruction, setpoint)

@@ -12,6 +12,7 @@ from eventvla.cli import app
 from eventvla.events.calibrate import (
     CalibrateConfig,
     CalibrationError,
+    FeatDistOptions,
     SimulatedEpisode,
     calibrate,
     evaluation_offsets,
@@ -21,8 +22,15 @@ from eventvla.events.calibrate import (
     static_episodes_for,
 )
 from eventvla.events.decoder import DecoderConfig, load_decoder
+from eventvla.events.featdist import FeatureDistance
 from eventvla.events.shards import EventStore
-from eventvla.events.train import TrainDecoderConfig, load_pairs, predict_pairs, train_decoder
+from eventvla.events.train import (
+    TrainDecoderConfig,
+    gather_features,
+    load_pairs,
+    predict_pairs,
+    train_decoder,
+)
 from eventvla.events.trigger import EventTrigger, consecutive_exceedances, load_thresholds, task_threshold
 
 
@@ -54,8 +62,9 @@ def test_two_consecutive_rule_golden_values():
 
 def test_estimator_offsets_follow_the_schedule():
     # H = 50, d = 5, 15 Hz: from the chunk's arrival (k = d) every 2 steps until the next inference at H.
+    # ... up to and including H when it falls on the grid: the runtime scores before it schedules.
     assert evaluation_offsets(50, 5, 2) == list(range(5, 50, 2))
-    assert evaluation_offsets(10, 2, 2) == [2, 4, 6, 8]
+    assert evaluation_offsets(10, 2, 2) == [2, 4, 6, 8, 10]
 
 
 def test_simulated_runtime_golden_episode():
@@ -131,6 +140,27 @@ def test_calibrate_writes_thresholds_report_and_simulation(trained, tmp_path):
     assert "| pick_place | static | decoder |" in md and "false_triggers_per_minute" in md
     with pytest.raises(KeyError, match="calibrated tasks"):
         task_threshold(doc, "unknown_task")
+    # The training-free feature distance beside it: cameras chosen on the training episodes, the
+    # threshold the P90 of its scores on the same static held-out pairs, recomputed with the module.
+    fd = doc["featdist"]["tasks"]["pick_place"]
+    assert fd["subset"] in ("front", "wrist", "all") and fd["cameras"]
+    assert set(fd["heldout_auroc"]) == set(fd["selection_auroc"]) == {"front", "wrist", "all"}
+    za = gather_features(store, pairs["episode_index"], pairs["anchor_frame"])
+    zn = gather_features(store, pairs["episode_index"], pairs["current_frame"])
+    scores = FeatureDistance(2, fd["camera_indices"])(za, zn).double().numpy()
+    assert fd["threshold"] == pytest.approx(np.percentile(scores, 90), rel=1e-4)
+    assert doc["featdist"]["trigger_simulation"]["pick_place"]["perturbations"] == sim["perturbations"]
+    assert "| pick_place | featdist |" in md and (out / "trigger_simulation_featdist.json").is_file()
+    # and train-decoder reported its held-out AUROC per camera subset next to the decoder's
+    assert set(meta["metrics"]["featdist"]["per_task"]["pick_place"]) == {"front", "wrist", "all"}
+    # fixed cameras are taken as given; an unknown one is named
+    fixed = calibrate(CalibrateConfig(decoder_dir=str(trained / "decoder"), output_dir=str(tmp_path / "cal2"),
+                                      thresholds_path=str(tmp_path / "t2.json"),
+                                      featdist=FeatDistOptions(cameras=["observation.images.wrist"])))
+    assert fixed["featdist"]["tasks"]["pick_place"]["camera_indices"] == [1]
+    with pytest.raises(CalibrationError, match="featdist.cameras"):
+        calibrate(CalibrateConfig(decoder_dir=str(trained / "decoder"), output_dir=str(tmp_path / "cal3"),
+                                  thresholds_path=str(tmp_path / "t3.json"), featdist=FeatDistOptions(cameras=["top"])))
 
 
 def test_cli_fails_clearly_on_a_task_without_static_episodes(tmp_path):

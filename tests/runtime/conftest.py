@@ -19,7 +19,11 @@ FEATURES = {**{c: {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "
             "action": {"dtype": "float32", "shape": (4,), "names": NAMES}}
 THRESHOLDS = {"percentile": 90, "consecutive": 2, "tasks": {
     "pick_place": {"threshold": 0.075, "n_static_pairs": 10},
-    "moving_target": {"threshold": 0.02, "n_static_pairs": 8}}}
+    "moving_target": {"threshold": 0.02, "n_static_pairs": 8}},
+    # the training-free trigger (event_featdist): its own threshold and cameras per task
+    "featdist": {"tasks": {"pick_place": {"threshold": 0.3, "cameras": ["observation.images.front"]},
+                           "moving_target": {"threshold": 0.2, "cameras": ["observation.images.front",
+                                                                           "observation.images.wrist"]}}}}
 
 
 def _stats():

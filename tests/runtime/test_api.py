@@ -82,3 +82,47 @@ def test_export_command_writes_a_bundle_and_reports_bad_input(run_dir, tmp_path)
     assert load_bundle(out).meta["scheduler"]["beta"] == 2.0 and (out / "config.yaml").is_file()
     res = runner.invoke(app, ["export", f"run_dir={tmp_path / 'empty'}"])
     assert res.exit_code == 1 and "missing" in res.output
+
+
+def test_controller_featdist_trigger_scores_the_feature_distance_of_its_cameras(run_dir, policy):
+    from eventvla.events.featdist import FeatureDistance
+
+    bundle = load_bundle(run_dir / "bundle")
+    ctl = Controller(bundle, policy, scheduler="event", task="pick_place", clock="sim", trigger="featdist")
+    assert ctl.runtime.scheduler.threshold == pytest.approx(0.3)  # featdist's own threshold, not the decoder's
+    est = ctl.runtime.estimator
+    observations = []
+    with World(WorldConfig(image_size=64, seed=3, time_limit_s=1.0)) as world:
+        result = run_episode(world, ctl.runtime, max_steps=20, on_step=lambda t, o, a: observations.append(o))
+        first = world.reset()
+    ticks = result.records["ticks"]
+    scored = [t["tick"] for t in ticks if t["score"] is not None]
+    assert scored and scored[0] == ctl.scheduler_config.delay_steps  # from the first chunk's arrival
+    anchor = policy.predict_chunk(policy.make_batch([observation_frame(first, policy.cameras)]),
+                                  policy.flow_noise([0])).features
+    for tick in scored[:3]:
+        obs = observations[tick - 1] if tick else first  # observations[i] is the one after tick i
+        want = FeatureDistance(2, cameras=[0])(anchor, est.encode(obs)).item()  # pick_place: front only
+        assert ticks[tick]["score"] == pytest.approx(want, rel=1e-4, abs=1e-6)
+    with pytest.raises(ValueError, match="trigger 'featdist' needs task"):
+        BundleEstimator(bundle, trigger="featdist")
+
+
+def test_an_estimator_that_declares_its_own_anchor_gets_encode_not_the_policy_features(run_dir, policy):
+    seen = []
+
+    class TimeAnchor:  # like the sim's perturbation oracle: the anchor is the request's time
+        anchor_from_policy = False
+
+        def encode(self, obs):
+            return float(obs.t)
+
+        def score(self, anchor, obs):
+            seen.append(anchor)
+            return 0.0
+
+    ctl = Controller(run_dir / "bundle", policy, scheduler="event", task="pick_place", clock="sim",
+                     estimator=TimeAnchor(), threshold=0.5)
+    with World(WorldConfig(image_size=64, seed=3, time_limit_s=1.0)) as world:
+        run_episode(world, ctl.runtime, max_steps=12)
+    assert seen and all(a == 0.0 for a in seen)  # the anchor is the first observation's time, a float

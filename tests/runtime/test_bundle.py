@@ -42,6 +42,35 @@ def test_bundle_layout_and_metadata(run_dir):
         bundle.threshold("stacking")
 
 
+def test_featdist_round_trip_thresholds_cameras_and_scores(run_dir):
+    from eventvla.events.featdist import FeatureDistance
+
+    bundle = load_bundle(run_dir / "bundle")
+    # per task: its own threshold, and its cameras as weights in the bundle's camera order
+    assert bundle.threshold("pick_place", "featdist") == pytest.approx(0.3)
+    assert bundle.featdist_task("pick_place")["weights"] == [1.0, 0.0]
+    assert bundle.featdist_task("moving_target")["weights"] == [1.0, 1.0]
+    with pytest.raises(BundleError, match="no featdist threshold for task 'stacking'"):
+        bundle.threshold("stacking", "featdist")
+    with pytest.raises(BundleError, match="trigger 'psychic'"):
+        bundle.threshold("pick_place", "psychic")
+    # the scripted method equals the Python module on the same features (the vision encoder is stored once)
+    gen = torch.Generator().manual_seed(3)
+    anchor, current = torch.rand(2, 2, 3, 64, 64, generator=gen), torch.rand(2, 2, 3, 64, 64, generator=gen)
+    with torch.no_grad():
+        za, zn = bundle.estimator.encode(anchor), bundle.estimator.encode(current)
+        for weights, cams in (([1.0, 0.0], [0]), ([0.0, 1.0], [1]), ([1.0, 1.0], [0, 1])):
+            got = bundle.estimator.feature_distance(za, current, torch.tensor(weights))
+            assert torch.allclose(got, FeatureDistance(2, cams)(za, zn), atol=1e-6)
+        assert (bundle.estimator.feature_distance(za, anchor, torch.ones(2)).abs() < 1e-6).all()
+    assert sorted(PARTS.values()) == ["decoder.pt", "estimator.pt"]  # no second copy of the encoder
+    # a bundle without the featdist section names what to do
+    meta = {**bundle.meta, "featdist": None}
+    bare = type(bundle)(path=bundle.path, meta=meta, estimator=bundle.estimator, thresholds=bundle.thresholds)
+    with pytest.raises(BundleError, match="featdist.enabled=true"):
+        bare.threshold("pick_place", "featdist")
+
+
 def test_bundle_scores_match_python_modules_in_a_torch_only_process(run_dir, tmp_path):
     policy = load_policy(run_dir / "finetune" / "final", device="cpu")
     decoder, _, _ = load_decoder(run_dir / "decoder")

@@ -17,7 +17,8 @@ from eventvla.sim.trials import trial_path
 
 def tiny(run_dir, out, **kw):  # noqa: F811
     base = dict(bundle_dir=str(run_dir / "bundle"), policy_dir=str(run_dir / "finetune/final"), output_dir=str(out),
-                methods=["event", "gap5"], settings=["dynamic_obstacle"], trials=1, time_limit_s=1.5, workers=1)
+                methods=["event", "event_featdist", "gap5"], settings=["dynamic_obstacle"], trials=1, time_limit_s=1.5,
+                workers=1)
     return BenchmarkConfig(**{**base, **kw})
 
 
@@ -30,19 +31,32 @@ def test_benchmark_end_to_end_is_deterministic_and_resumes(run_dir, tmp_path):  
     results = benchmark(tiny(run_dir, one))
     benchmark(tiny(run_dir, two))
     # simulated time: the same seeds give byte-identical trials and results
-    assert _trial_files(one) == _trial_files(two) and len(_trial_files(one)) == 2
+    assert _trial_files(one) == _trial_files(two) and len(_trial_files(one)) == 3
     assert (one / "results.json").read_text() == (two / "results.json").read_text()
     assert (one / "table2.md").read_text() == (two / "table2.md").read_text()
-    for name in ("table2.csv", "table2.md", "smoothness.csv", "smoothness.md", "results.json", "config.yaml",
-                 "run_info.json", "_SUCCESS", "figures/aggregate.png", "figures/execution_horizon.png"):
+    for name in ("table2.csv", "table2.md", "smoothness.csv", "smoothness.md", "detection.md", "results.json",
+                 "config.yaml", "run_info.json", "_SUCCESS", "figures/aggregate.png", "figures/success.png",
+                 "figures/execution_horizon.png"):
         assert (one / name).is_file() and (one / name).stat().st_size > 0, name
     assert not (one / "task2.csv").exists()  # no moving_target setting in this grid
     rows = list(csv.reader((one / "table2.csv").open()))
     assert rows[0][:5] == ["Method", "Dynamic Pick (%)", "Dynamic Avoid (%)", "Dynamic Place (%)", "Dynamic Full (%)"]
-    assert [r[0] for r in rows[1:]] == ["Ours (event)", "Fixed g=5"] and rows[1][-1] == "1"
+    assert [r[0] for r in rows[1:]] == ["Ours (event)", "Event, feature distance", "Fixed g=5"] and rows[1][-1] == "1"
     cell = results["cells"]["gap5"]["dynamic_obstacle"]
     rec = json.loads(trial_path(one / "trials", "gap5", "dynamic_obstacle", 0).read_text())
     assert cell["trials"] == 1 and cell["full"]["success"] == int(rec["stages"]["full"])
+    # every rate carries its Wilson 95 % interval: 1 trial of 1 success is [0.21, 1], of 0 it is [0, 0.79]
+    assert cell["full"]["ci95"] == pytest.approx([0.206549, 1.0] if cell["full"]["success"] else [0.0, 0.793451],
+                                                 abs=1e-6)
+    assert cell["detection"] is None  # no estimator: no detection diagnostics
+    det = results["cells"]["event"]["dynamic_obstacle"]["detection"]
+    ev = json.loads(trial_path(one / "trials", "event", "dynamic_obstacle", 0).read_text())
+    assert det["perturbations"] == len(ev["perturbations"]) and det["detected"] + det["missed"] == det["perturbations"]
+    assert det["static_minutes"] > 0 and ev["estimator"] == "bundle:decoder"
+    # the training-free row runs on the bundle's feature distance with its own threshold
+    fd = json.loads(trial_path(one / "trials", "event_featdist", "dynamic_obstacle", 0).read_text())
+    assert fd["estimator"] == "bundle:featdist" and fd["threshold"] == pytest.approx(0.3)
+    assert fd["ticks"]["score"] != ev["ticks"]["score"]
     assert cell["inferences"] == rec["accounting"]["inferences"] > 2  # g = 5: an inference every 10 ticks
     assert results["smoothness"]["gap5"]["mean_jerk"] == pytest.approx(rec["smoothness"]["mean_jerk"])
     # resume: nothing is recomputed, the outputs are rebuilt identically
@@ -59,22 +73,31 @@ def test_parallel_workers_give_the_serial_results(run_dir, tmp_path):  # noqa: F
     par, ser = tmp_path / "par", tmp_path / "ser"
     benchmark(tiny(run_dir, par, workers=2))
     benchmark(tiny(run_dir, ser))
-    assert _trial_files(par) == _trial_files(ser) and len(_trial_files(par)) == 2
+    assert _trial_files(par) == _trial_files(ser) and len(_trial_files(par)) == 3
     assert (par / "results.json").read_text() == (ser / "results.json").read_text()
 
 
 def test_tables_have_the_papers_layout():
-    def cell(full, n=20):
+    def cell(full, n=20, detection=None):
         return {"trials": n, **{s: {"success": full, "rate": full / n} for s in ("pick", "avoid", "place", "full")},
                 "mean_jerk": 1.0, "max_jerk": 2.0, "mean_jump": 0.1, "max_jump": 0.2, "executed_per_chunk": 40.0,
-                "inferences": 8.0, "events": 2.0}
-    cells = {"event": {"static_obstacle": cell(20), "dynamic_obstacle": cell(20), "moving_target": cell(17)},
+                "inferences": 8.0, "events": 2.0, "detection": detection}
+    det = {"perturbations": 40, "detected": 30, "missed": 10, "delay_s_median": 0.25, "delay_s_p90": 0.6,
+           "false_triggers": 3, "static_minutes": 2.0, "false_triggers_per_static_minute": 1.5}
+    cells = {"event": {"static_obstacle": cell(20), "dynamic_obstacle": cell(20, detection=det),
+                       "moving_target": cell(17)},
              "sync": {"static_obstacle": cell(10), "dynamic_obstacle": cell(3), "moving_target": cell(1)}}
     out = tables(cells, ["sync", "event"])
     md = out["table2"][1].splitlines()
     assert md[0].startswith("| Method | Static Pick (%) |") and "Dynamic Full (%)" in md[0]
-    assert md[2] == "| Synchronous | 50 | 50 | 50 | 50 | 15 | 15 | 15 | 15 | 20 |"
-    assert out["task2"][1].splitlines()[3] == "| Ours (event) | 85 | 20 |"
+    # each rate with its Wilson 95 % interval: 10 of 20 -> 30-70 %, 3 of 20 -> 5-36 %
+    assert md[2] == ("| Synchronous | 50 [30-70] | 50 [30-70] | 50 [30-70] | 50 [30-70] | 15 [5-36] | 15 [5-36] "
+                     "| 15 [5-36] | 15 [5-36] | 20 |")
+    assert out["task2"][1].splitlines()[3] == "| Ours (event) | 85 [64-95] | 20 |"
+    det_md = out["detection"][1].splitlines()
+    assert len(det_md) == 3  # one estimator cell with diagnostics
+    assert det_md[2] == ("| Ours (event) | dynamic_obstacle | 20 | 30/40 (75 [60-86] %) | 0.25 | 0.60 "
+                         "| 3 in 2.0 min | 1.5 |")
 
 
 def test_benchmark_cli_rejects_unknown_method(run_dir, tmp_path):  # noqa: F811
@@ -89,10 +112,36 @@ def test_benchmark_refuses_an_uncalibrated_task_before_running(run_dir, tmp_path
     meta = json.loads((bundle / "bundle.json").read_text())
     meta["thresholds"]["tasks"].pop("moving_target")
     (bundle / "bundle.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match=r"no event threshold for task\(s\) \['moving_target'\]"):
+    with pytest.raises(ValueError, match=r"no decoder threshold for task\(s\) \['moving_target'\]"):
         benchmark(tiny(run_dir, tmp_path / "b", bundle_dir=str(bundle), settings=["moving_target"]))
     assert not (tmp_path / "b" / "trials").exists()
+    meta["featdist"]["tasks"].pop("pick_place")
+    (bundle / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"no featdist threshold for task\(s\) \['pick_place'\]"):
+        benchmark(tiny(run_dir, tmp_path / "c", bundle_dir=str(bundle), methods=["event_featdist"]))
 
+
+def test_detection_diagnostics_of_a_known_trial():
+    from eventvla.sim.trials import detection_summary, trial_detection
+
+    def rec(started, perturbation_ticks, estimator="bundle:decoder"):
+        return {"estimator": estimator, "scheduler": {"control_hz": 30.0}, "ticks": {"started": started},
+                "perturbations": [{"t": p / 30.0} for p in perturbation_ticks]}
+
+    started = [None] * 120
+    started[0], started[10], started[50], started[70] = "initial", "event", "gap", "event"
+    # perturbations at ticks 40 and 90: the first is detected at 70 (30 ticks = 1 s), the second missed;
+    # the event at 10 came before anything moved: a false trigger in 40 static ticks
+    d = trial_detection(rec(started, [40, 90]))
+    assert d == {"perturbations": 2, "detected": 1, "delays_s": [1.0], "false_triggers": 1, "static_s": 40 / 30,
+                 "events": 2}
+    assert trial_detection(rec(started, [], estimator=None)) is None
+    static = trial_detection(rec(started, []))  # a static setting: every event is false
+    assert static["false_triggers"] == 2 and static["static_s"] == 4.0
+    cell = detection_summary([rec(started, [40, 90]), rec(started, [])])
+    assert (cell["perturbations"], cell["detected"], cell["missed"], cell["false_triggers"]) == (2, 1, 1, 3)
+    assert cell["false_triggers_per_static_minute"] == pytest.approx(3 / ((40 + 120) / 30 / 60))
+    assert cell["delay_s_median"] == 1.0 and cell["detection_ci95"] == pytest.approx([0.094531, 0.905469], abs=1e-6)
 
 def test_execution_horizon_plot_picks_a_trial_where_the_method_met_a_perturbation():
     from eventvla.sim.benchmark import _telling_trial

@@ -123,6 +123,21 @@ def test_methods_map_to_the_papers_schedulers(run_dir):  # noqa: F811
         scheduler_for(bundle, "ours")
 
 
+@pytest.mark.parametrize("method", ["event", "gap5"])
+def test_lockstep_trials_equal_one_at_a_time(run_dir, method):  # noqa: F811
+    rep = Replayer(run_dir / "bundle", run_dir / "finetune/final", render_size=96)
+    together = rep.run_trials(method, "dynamic_obstacle", [0, 1, 2], seed=5, time_limit_s=1.0)
+    alone = [rep.run_trial(method, "dynamic_obstacle", trial=i, seed=5, time_limit_s=1.0) for i in range(3)]
+    assert len({json.dumps(r["actions"]) for r in together}) == 3  # three different trials
+    for a, b in zip(together, alone, strict=True):
+        assert (a["seed"], a["stages"], a["steps"]) == (b["seed"], b["stages"], b["steps"])
+        assert [(c["cause"], c["start_tick"]) for c in a["chunks"]] == [(c["cause"], c["start_tick"]) for c in b["chunks"]]
+        np.testing.assert_allclose(a["actions"], b["actions"], atol=1e-4)
+        if method == "event":
+            scores = [(x, y) for x, y in zip(a["ticks"]["score"], b["ticks"]["score"], strict=True) if x is not None]
+            assert scores and np.allclose(*zip(*scores, strict=True), atol=1e-4)
+
+
 def test_smoothness_of_a_known_trajectory():
     t = np.arange(10) / 30.0
     cubic = np.stack([t**3, np.zeros(10), np.zeros(10), np.zeros(10)], axis=1)
