@@ -114,10 +114,14 @@ class Replayer:
         render_size: See ``TrialSettings.render_size``.
         chunk_source: ``policy`` or ``expert`` (see ``TrialSettings.chunk_source``).
         noise_scale: The policy's flow-noise scale (see ``TrialSettings.noise_scale``).
+        lazy_images: Render a camera only when its frame is read (:mod:`eventvla.sim.frames`); False
+            renders both cameras every tick (the same pixels and records, slower: the runner before
+            lockstep trials, kept for ``benchmarks/trial_speed.py``).
     """
 
     def __init__(self, bundle: Path | str, policy: Path | str, device: str = "cpu", threads: int = 1,
-                 render_size: int = 0, chunk_source: str = "policy", noise_scale: float = 1.0):
+                 render_size: int = 0, chunk_source: str = "policy", noise_scale: float = 1.0,
+                 lazy_images: bool = True):
         os.environ.setdefault("MUJOCO_GL", "egl")
         import torch
 
@@ -130,6 +134,7 @@ class Replayer:
         if threads > 0:
             torch.set_num_threads(threads)
         self.chunk_source = chunk_source
+        self.lazy_images = bool(lazy_images)
         self.bundle = load_bundle(bundle)
         self.policy_dir = Path(policy).resolve()
         self.image_size = int(self.bundle.image_shape[1])
@@ -212,7 +217,7 @@ class Replayer:
                 trial_seed = int(seed) + int(trial)
                 wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
                                    seed=trial_seed, time_limit_s=time_limit_s)
-                world = stack.enter_context(World(wcfg, lazy_images=True))
+                world = stack.enter_context(World(wcfg, lazy_images=self.lazy_images))
                 env = AsRecorded(world, self.image_size) if self.render_size else world
                 # (the oracle's anchor is the request's time: it declares anchor_from_policy = False)
                 estimator = PerturbationOracle(world) if oracle else bundle_estimator
