@@ -196,6 +196,29 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
     return rows
 
 
+def estimator_section(thresholds: dict | None) -> str:
+    """The learned decoder beside the training-free feature distance, per task: held-out AUROC and what
+    the calibration's simulated runtime did (detections, median delay, false triggers per static minute);
+    the closed-loop diagnostics are the benchmarks' ``detection`` tables."""
+    if not thresholds or not thresholds.get("featdist"):
+        return ""
+    rows = []
+    for task, entry in thresholds.get("tasks", {}).items():
+        fd = thresholds["featdist"]["tasks"].get(task, {})
+        for name, auroc, cams, sim in (
+                ("decoder", entry.get("auroc_event_vs_static"), "all",
+                 thresholds.get("trigger_simulation", {}).get(task, {})),
+                ("featdist", fd.get("auroc_event_vs_static"), fd.get("subset", "-"),
+                 thresholds["featdist"].get("trigger_simulation", {}).get(task, {}))):
+            rows.append({"task": task, "estimator": name, "cameras": cams,
+                         "held-out AUROC": "-" if auroc is None else round(float(auroc), 3),
+                         "detected": f"{sim.get('detected', '-')}/{sim.get('perturbations', '-')}",
+                         "median delay (s)": sim.get("trigger_delay_s_median", "-"),
+                         "false triggers / static min": sim.get("false_triggers_per_minute", "-")})
+    return ("## Estimators side by side (calibration's simulated runtime, held-out episodes)\n\n"
+            + _table(rows) + "\n")
+
+
 def build_report(cfg: ReportConfig) -> Path:
     """Writes the report of ``cfg.run_dir`` and returns its path."""
     run = Path(cfg.run_dir)
@@ -246,6 +269,7 @@ def build_report(cfg: ReportConfig) -> Path:
                 for t, d in thresholds.get("tasks", {}).items()]
         parts.append(_table(rows))
     parts.append(_markdown_tables(run / "calibration") + _figures(run / "calibration", out.parent))
+    parts.append(estimator_section(thresholds if isinstance(thresholds, dict) else None))
 
     parts.append("## Closed-loop benchmark (simulated time, the policy's chunks)\n\n")
     parts.append(_markdown_tables(run / "benchmark") + _figures(run / "benchmark", out.parent))

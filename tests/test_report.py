@@ -77,3 +77,19 @@ def test_report_opens_with_the_targets_and_writes_them_as_json(tmp_path):
     rows = json.loads((run / "report" / "targets.json").read_text())
     met = sum(r["met"] == "yes" for r in rows)
     assert f"## Targets ({met} of {len(rows)} met)" in text
+
+
+def test_estimator_section_puts_the_decoder_beside_the_feature_distance():
+    from eventvla.report import estimator_section
+
+    doc = {"tasks": {"pick_place": {"auroc_event_vs_static": 0.8}},
+           "trigger_simulation": {"pick_place": {"detected": 15, "perturbations": 21, "trigger_delay_s_median": 0.47,
+                                                 "false_triggers_per_minute": 20.8}},
+           "featdist": {"tasks": {"pick_place": {"auroc_event_vs_static": 0.9123, "subset": "front"}},
+                        "trigger_simulation": {"pick_place": {"detected": 18, "perturbations": 21,
+                                                              "trigger_delay_s_median": 0.3,
+                                                              "false_triggers_per_minute": 4.0}}}}
+    text = estimator_section(doc)
+    assert "| pick_place | decoder | all | 0.8 | 15/21 | 0.47 | 20.8 |" in text
+    assert "| pick_place | featdist | front | 0.912 | 18/21 | 0.3 | 4 |" in text
+    assert estimator_section({"tasks": {}}) == "" and estimator_section(None) == ""
