@@ -28,12 +28,15 @@ def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_pat
         assert section in report
     assert "| train-decoder |" in report
     results = json.loads((run / "benchmark" / "results.json").read_text())
-    assert set(results["cells"]) == {"sync", "gap5", "event"} and results["chunk_source"] == "policy"
+    assert set(results["cells"]) == {"sync", "gap5", "event", "event_featdist"} and results["chunk_source"] == "policy"
+    assert results["cells"]["event_featdist"]["dynamic_obstacle"]["detection"] is not None
     expert = json.loads((run / "benchmark_expert" / "results.json").read_text())
-    assert expert["chunk_source"] == "expert" and set(expert["cells"]) == {"gap45", "event_oracle"}
+    assert expert["chunk_source"] == "expert" and set(expert["cells"]) == {"gap45", "event_featdist", "event_oracle"}
     assert "with the expert's chunks" in report
     thresholds = json.loads((run / "thresholds.json").read_text())
     assert set(thresholds["tasks"]) == {"pick_place", "moving_target"}
+    assert set(thresholds["featdist"]["tasks"]) == {"pick_place", "moving_target"}
+    assert "Estimators side by side" in report
 
     again = subprocess.run([REPO / "pipelines/embedded.sh", "smoke", run], capture_output=True, text=True,
                            env=env, timeout=600)
