@@ -111,7 +111,16 @@ def _importers_of(prefix: str) -> set[str]:
 
 
 def test_lerobot_policies_and_peft_only_in_the_policy_adapter():
-    assert _importers_of("lerobot.policies") | _importers_of("peft") == {"eventvla.policy.adapter"}
+    """The adapter is a package cut along its seams; nothing outside it imports its parts."""
+    adapter = "eventvla.policy.adapter"
+    importers = _importers_of("lerobot.policies") | _importers_of("peft")
+    assert adapter in importers and {m.rpartition(".")[0] or m for m in importers - {adapter}} == {adapter}
+    parts = {m for m in _graph() if m.startswith(adapter + ".")}
+    assert len(parts) >= 5 and not {m for m in _graph() if not m.startswith(adapter)} & _importers_of_any(parts)
+
+
+def _importers_of_any(modules: set[str]) -> set[str]:
+    return {m for m, deps in _graph().items() if deps & modules}
 
 
 def test_lerobot_datasets_only_in_the_dataset_adapter():
