@@ -74,7 +74,8 @@ def episode(tiny_dataset, tiny_checkpoint):
     return load_policy(tiny_checkpoint), EpisodeFrames(ds, start, stop, cache=True), episode_actions(ds, start, stop)
 
 
-@pytest.mark.parametrize(("pool", "dims"), [(1, None), (2, [0, 2])])
+# (1, None) is the plain case of (2, [0, 2]) (pooling and a dim subset on top): slow-marked (10 s)
+@pytest.mark.parametrize(("pool", "dims"), [pytest.param(1, None, marks=pytest.mark.slow), (2, [0, 2])])
 def test_fast_path_equals_literal_algorithm(episode, pool, dims):
     policy, frames, actions = episode
     horizon, num_k = policy.chunk_size, policy.chunk_size - D

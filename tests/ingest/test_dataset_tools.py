@@ -63,6 +63,7 @@ def test_the_trainers_in_memory_items_carry_the_columns_as_lerobot_does(imported
         assert torch.equal(got["stamp.front"], want["stamp.front"])
 
 
+@pytest.mark.slow  # lerobot's own tool in a subprocess, then build-events (25 s)
 def test_lerobot_edit_dataset_delete_episodes_keeps_the_condition_and_build_events_runs(imported, tmp_path):
     edited = tmp_path / "edited"
     tool = Path(sys.executable).with_name("lerobot-edit-dataset")

@@ -96,6 +96,7 @@ def test_the_merge_reads_the_episode_table_lerobot_reads(sim_inputs, cfg_for, tm
     assert ours.to_dict() == theirs.to_dict() and ours.num_rows == 2
 
 
+@pytest.mark.slow  # the video variant of the two-worker import (AV1 encoding, 10 s)
 def test_two_workers_with_videos_give_the_same_videos(sim_inputs, cfg_for, tmp_path):
     import av
 

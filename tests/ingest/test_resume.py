@@ -8,6 +8,7 @@ import sys
 import time
 
 import pyarrow.parquet as pq
+import pytest
 
 from eventvla.ingest import import_logs
 
@@ -21,6 +22,7 @@ def dataset_content(root):
         (root / "meta" / "eventvla_episodes.jsonl").read_text(), stats
 
 
+@pytest.mark.slow  # a real SIGKILL of a CLI subprocess (20 s); that a failed import leaves nothing is checked in-process (test_bad_inputs)
 def test_killed_import_leaves_nothing_and_rerun_equals_uninterrupted(make_log, cfg_for, tmp_path, leftovers):
     for seed in range(1, 5):
         make_log(f"pick_place/{('static', 'dynamic')[seed % 2]}/ep{seed:06d}.mcap", seed=seed, duration_s=1.5)

@@ -104,6 +104,7 @@ def test_rtc_twin_follows_the_leftover_and_leaves_the_plain_policy_alone(tiny_po
         p.predict_chunk(batch, p.flow_noise([1]), inference_delay=d, prev_chunk_left_over=leftover)
 
 
+@pytest.mark.slow  # a second interpreter importing lerobot (20 s); the fast suite round-trips in-process and lerobot-rollout loads in a fresh one
 def test_save_load_round_trip_in_a_fresh_process(tiny_policy, tmp_path):
     p = tiny_policy
     save_policy(p, tmp_path / "ckpt")

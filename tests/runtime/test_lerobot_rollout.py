@@ -121,6 +121,7 @@ def test_event_engine_runs_an_episode_and_writes_outcome_and_accounting(run_dir,
     assert json.loads((run_dir / "rollout_event_accounting.json").read_text())["summary"] == summary
 
 
+@pytest.mark.slow  # the second engine's 2 s episode (15 s); the fast suite runs the event engine's
 def test_lerobots_rtc_engine_runs_beside_it(lerobot_policy, tmp_path):
     record = rollout(tmp_path / "rtc", lerobot_policy, RTC_ARGS)
     assert record["engine"] == "rtc"
