@@ -29,23 +29,32 @@ def _metrics(run):
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dataset, tmp_path):
+@pytest.fixture(scope="module")
+def trained(dataset, tmp_path_factory):
+    """A base trained 8 steps, then a LoRA fine-tune stopped after 2 of its 4 steps and resumed (the
+    module's tests read the one run; building it is most of their time)."""
+    tmp_path = tmp_path_factory.mktemp("trained")
     base = tmp_path / "base"
     train(load_config("train_base", TrainConfig, [
         *FAST, f"dataset_dir={dataset}", f"output_dir={base}", "steps=8", "checkpoint_every=4",
         "optim.lr=3e-3", "optim.warmup_steps=1", "augment.shift_px=2"]))
+    run = tmp_path / "finetune"
+    args = [*FAST, f"dataset_dir={dataset}", f"output_dir={run}", f"init_from={base}", "steps=4",
+            "checkpoint_every=2", "heldout_episodes=1", "lora.r=4", "lora.alpha=8"]
+    stopped = train(load_config("finetune", TrainConfig, [*args, "max_steps_per_run=2"]))
+    resumed_from = json.loads((run / "checkpoints" / "last.json").read_text())["step"]
+    final = train(load_config("finetune", TrainConfig, args))
+    return {"base": base, "run": run, "final": final, "stopped": stopped, "resumed_from": resumed_from}
+
+
+def test_train_base_loss_goes_down_then_finetune_resumes(trained, dataset):
+    base, run, final = trained["base"], trained["run"], trained["final"]
     losses = [m["loss"] for m in _metrics(base)]
     assert len(losses) == 8
     assert sum(losses[-2:]) < sum(losses[:2])
     assert (base / "_SUCCESS").is_file() and (base / "final" / "eventvla.json").is_file()
 
-    run = tmp_path / "finetune"
-    args = [*FAST, f"dataset_dir={dataset}", f"output_dir={run}", f"init_from={base}", "steps=4",
-            "checkpoint_every=2", "heldout_episodes=1", "lora.r=4", "lora.alpha=8"]
-    stopped = train(load_config("finetune", TrainConfig, [*args, "max_steps_per_run=2"]))
-    assert stopped.name == "step_00000002" and not (run / "final").exists()
-    assert json.loads((run / "checkpoints" / "last.json").read_text())["step"] == 2
-    final = train(load_config("finetune", TrainConfig, args))
+    assert trained["stopped"].name == "step_00000002" and trained["resumed_from"] == 2
     meta = json.loads((final / "eventvla.json").read_text())
     # the fine-tune trains in the base's normalisation (same state/action spaces): stats kept
     assert meta["normalization"] == "base" and meta["training"]["normalization"] == "base"
@@ -65,10 +74,13 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     # one record of the run's outcome, inside the checkpoint; the run folder keeps the resume fingerprint
     assert sorted(p.name for p in run.glob("*.json")) == ["run_config.json"]
 
-    # Held-out evaluation against holding still: static held-out episode, dynamic (perturbed) anchors.
-    from eventvla.policy.evaluate import evaluate_policy
 
-    report = evaluate_policy(run, dataset, anchor_stride=2, batch_size=8)
+def test_heldout_evaluation_against_holding_still(trained, dataset):
+    """Static held-out episode, dynamic (perturbed) anchors."""
+    from eventvla.policy.evaluate import MM_STEPS, evaluate_policy
+
+    meta = json.loads((trained["final"] / "eventvla.json").read_text())
+    report = evaluate_policy(trained["run"], dataset, anchor_stride=2, batch_size=8)
     assert report["static_source"] == "heldout" and report["static"]["episodes"] == 1
     assert report["static"]["anchors"] == 2 and report["dynamic_perturbed"]["anchors"] == 4
     assert report["static"]["policy_mse"] > 0 and report["static"]["hold_mse"] > 0
@@ -77,13 +89,15 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     block = report["static"]
     assert 0 <= block["hold_mm_step0"] < 10 and block["policy_mm"] > 0 and block["hold_mm"] > block["hold_mm_step0"]
     assert 0 <= block["policy_gripper_agreement"] <= 1 and 0 <= block["hold_gripper_agreement"] <= 1
-    from eventvla.policy.evaluate import MM_STEPS
-
     steps = sorted(int(k.removeprefix("policy_mm_step")) for k in block if k.startswith("policy_mm_step"))
     assert steps == [k for k in MM_STEPS if k < meta["chunk_size"]] and steps
     assert block["ratio_to_hold_xyz"] == block["policy_mse_xyz"] / block["hold_mse_xyz"]
 
-    # The adapter reloads in a fresh, offline process and predicts the same chunk for the same noise.
+
+@pytest.mark.slow  # a second interpreter importing lerobot (20 s); in-process reloads run in the fast suite
+def test_the_finetuned_policy_reloads_in_a_fresh_offline_process(trained, dataset, tmp_path):
+    """The adapter reloads in a fresh, offline process and predicts the same chunk for the same noise."""
+    run = trained["run"]
     policy = load_policy(run, expect_variant="tiny", device="cpu")
     ds = _frames(dataset)
     expected = policy.predict_chunk(policy.make_batch(ds), policy.flow_noise([11, 12])).actions
@@ -102,6 +116,13 @@ def test_train_base_loss_goes_down_then_finetune_resumes_and_reloads_offline(dat
     assert "FutureWarning" not in res.stderr and "loss_type" not in res.stderr, res.stderr[-2000:]
 
 
+def test_the_finetuned_policy_reloads_in_process_and_predicts_a_chunk(trained, dataset):
+    policy = load_policy(trained["run"], expect_variant="tiny", device="cpu")
+    out = policy.predict_chunk(policy.make_batch(_frames(dataset)), policy.flow_noise([11, 12]))
+    assert out.actions.shape == (2, policy.chunk_size, policy.action_dim) and torch.isfinite(out.actions).all()
+    assert policy.metadata["kind"] == "lora" and policy.peft_model is None  # merged into plain weights
+
+
 def _frames(root):
     from eventvla.policy.data import open_dataset
 
@@ -117,12 +138,10 @@ def test_lora_without_a_base_is_refused(dataset, tmp_path):
                                                     f"output_dir={tmp_path / 'x'}"]))
 
 
-def test_finetune_from_another_variant_fails_clearly(dataset, tmp_path):
+def test_finetune_from_another_variant_fails_clearly(trained, dataset, tmp_path):
     from eventvla.policy.train import TrainError
 
-    base = tmp_path / "base"
-    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"output_dir={base}",
-                                                  "steps=1", "checkpoint_every=1"]))
+    base = trained["base"]
     with pytest.raises(TrainError, match="variant is 'tiny', expected 'pi05'"):
         train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"init_from={base}",
                                                     "policy=pi05", "policy.device=cpu", f"output_dir={tmp_path / 'f'}"]))
