@@ -44,6 +44,8 @@ class ChunkRecord:
         jump: L2 norm of (first executed action of this chunk - last executed action before it).
         jump_max_abs: Largest absolute component of that difference.
         inference_s: Wall time of the policy call (0 in sim time unless measured).
+        rejected: Why the chunk was rejected instead of joining the buffer (the policy raised, or
+            returned non-finite values or the wrong shape); None: accepted (or not arrived).
     """
 
     chunk_id: int
@@ -60,6 +62,7 @@ class ChunkRecord:
     jump: float | None = None
     jump_max_abs: float | None = None
     inference_s: float = 0.0
+    rejected: str | None = None
 
 
 @dataclass
@@ -91,6 +94,17 @@ class Accounting:
         self.ticks: list[TickRecord] = []
         self._last_action: np.ndarray | None = None
         self._pending_jump: int | None = None  # chunk whose first executed action is still to come
+        self.estimator_failures: list[dict] = []
+        self.stopped: str | None = None
+
+    def reject(self, rec: ChunkRecord, tick: int, reason: str) -> None:
+        """A chunk that came back unusable: counted, never executed."""
+        rec.rejected = reason
+        rec.delay_steps = tick - rec.start_tick
+
+    def estimator_failure(self, tick: int, reason: str) -> None:
+        """An estimator evaluation that raised or returned a non-finite score (nothing was scored)."""
+        self.estimator_failures.append({"tick": tick, "reason": reason})
 
     def start(self, cause: str, tick: int, gap_steps: int | None, planned_delay_steps: int) -> ChunkRecord:
         rec = ChunkRecord(len(self.chunks), cause, tick, gap_steps, planned_delay_steps)
@@ -119,7 +133,7 @@ class Accounting:
 
     def summary(self) -> dict:
         """Counts and statistics over the rows (JSON-able)."""
-        arrived = [c for c in self.chunks if c.arrival_tick is not None]
+        arrived = [c for c in self.chunks if c.arrival_tick is not None and c.rejected is None]
         first_arrival = arrived[0].arrival_tick if arrived else len(self.ticks)
         held_after = sum(1 for t in self.ticks if t.held and t.tick >= first_arrival)
         # the last chunk is cut by the end of the run: its count is not an execution horizon
@@ -136,11 +150,15 @@ class Accounting:
             "executed_per_chunk": _stats(horizons),
             "jump": _stats(jumps),
             "mean_inference_s": float(np.mean([c.inference_s for c in arrived])) if arrived else None,
+            "rejected_chunks": sum(c.rejected is not None for c in self.chunks),
+            "estimator_failures": len(self.estimator_failures),
+            "stopped": self.stopped,
         }
 
     def to_dict(self) -> dict:
         return {"chunks": [dataclasses.asdict(c) for c in self.chunks],
                 "ticks": [dataclasses.asdict(t) for t in self.ticks],
+                "estimator_failures": list(self.estimator_failures),
                 "summary": self.summary()}
 
 

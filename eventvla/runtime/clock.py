@@ -65,14 +65,17 @@ class Clock(Protocol):
 
 
 class SimClock:
-    """Simulated time: inference takes exactly ``delay_steps`` ticks.
+    """Simulated time: inference takes exactly ``delay_steps`` ticks, or a delay drawn from a latency
+    model (:mod:`eventvla.runtime.latency`; the scheduler still plans with ``delay_steps``).
 
     Args:
         control_hz: Control rate (only used for ``now_s``).
+        latency: A ``LatencyModel``; None = exactly the planned delay.
     """
 
-    def __init__(self, control_hz: float = 30.0):
+    def __init__(self, control_hz: float = 30.0, latency: Any = None):
         self.control_hz = control_hz
+        self.latency = latency
         self.tick = -1
 
     def next_tick(self) -> int:
@@ -83,7 +86,8 @@ class SimClock:
         return max(self.tick, 0) / self.control_hz
 
     def submit(self, fn: Callable[[], Any], delay_steps: int) -> Job:
-        job = Job(start_tick=self.tick, ready_tick=self.tick + delay_steps)
+        delay = delay_steps if self.latency is None else self.latency.sample(delay_steps)
+        job = Job(start_tick=self.tick, ready_tick=self.tick + delay)
         start = time.perf_counter()
         try:
             job.value = fn()

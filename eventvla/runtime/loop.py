@@ -13,6 +13,18 @@ Each ``Runtime.step(observation)`` is one control tick, in this order:
    by default the observation's ``setpoint``; never its measured state, which for a gripper that
    squeezes an object is not the command that keeps it squeezed).
 
+Faults, each answered here so that every caller (``Controller``, the replay, the lerobot-rollout
+engine) gets the same response:
+
+* a chunk that arrives after the buffer ran out: the robot held its last command meanwhile (the
+  starved ticks are counted);
+* an inference that raised, or a chunk with NaN/Inf values or the wrong shape: the chunk is rejected
+  (never executed, ``ChunkRecord.rejected`` says why), what is buffered goes on executing, and the
+  scheduler asks again at its next decision; after ``max_failures`` rejections in a row the runtime
+  stops (:class:`RuntimeStopped`, ``summary()["stopped"]``) and the robot is left holding;
+* an estimator that raised or returned a non-finite score: nothing is scored on that tick (counted
+  in ``estimator_failures``), so the gap schedule goes on and a broken estimator never fires events.
+
 The caller supplies the policy (``policy_fn(request) -> ChunkResult``), the estimator (an object with
 ``encode(obs)`` and ``score(anchor, obs)``, e.g. ``eventvla.runtime.api.BundleEstimator``) and, for
 whole episodes, an environment with ``reset() -> obs``, ``step(action) -> obs`` and ``done``.
@@ -93,6 +105,11 @@ class Estimator(Protocol):
 PolicyFn = Callable[[InferenceRequest], ChunkResult]
 
 
+class RuntimeStopped(RuntimeError):
+    """The runtime stopped safely: ``max_failures`` inferences in a row were rejected (the message and
+    ``Accounting.stopped`` say why); the robot must hold its last command."""
+
+
 class Runtime:
     """Step-wise runtime (one call per control tick). See the module docstring for the tick order.
 
@@ -104,12 +121,17 @@ class Runtime:
         hold_fn: Action to send while the buffer is empty and nothing was executed yet: the command
             the robot is executing. Default: the observation's ``setpoint`` (attribute or dict key);
             an observation without one is an error (a real robot must be told what to hold).
+        max_failures: Rejected inferences in a row after which the runtime stops (:class:`RuntimeStopped`).
     """
 
     def __init__(self, scheduler: ChunkScheduler, policy_fn: PolicyFn, estimator: Estimator | None = None,
-                 clock: Clock | None = None, hold_fn: Callable[[Any], np.ndarray] | None = None):
+                 clock: Clock | None = None, hold_fn: Callable[[Any], np.ndarray] | None = None,
+                 max_failures: int = 3):
         if scheduler.uses_estimator and estimator is None:
             raise ValueError(f"scheduler {scheduler.name!r} needs an estimator")
+        if max_failures < 1:
+            raise ValueError(f"max_failures = {max_failures}: expected >= 1")
+        self.max_failures = int(max_failures)
         self.scheduler, self.policy_fn, self.estimator = scheduler, policy_fn, estimator
         self.clock = clock if clock is not None else SimClock()
         self.hold_fn = hold_fn or setpoint_of
@@ -125,6 +147,8 @@ class Runtime:
         self._arrival_tick: int | None = None
         self._chunk_id: int | None = None  # the chunk the buffer's actions belong to
         self._last_action: np.ndarray | None = None
+        self._failures = 0  # rejected inferences in a row
+        self._action_dim: int | None = None
         self.score_due = False
 
     @property
@@ -135,7 +159,11 @@ class Runtime:
         """One control tick: the action to send now (float32 (action_dim,))."""
         row = self.begin_tick(observation)
         if self.score_due:
-            self.record_score(row, self.estimator.score(self._anchor, observation))
+            try:
+                score = self.estimator.score(self._anchor, observation)
+            except Exception as err:  # a failed estimator scores nothing: the gap schedule goes on
+                score = f"{type(err).__name__}: {err}"
+            self.record_score(row, score)
         return self.finish_tick(observation, row)
 
     # The tick in three parts, so that a caller stepping several runtimes in lockstep can score all of
@@ -157,9 +185,14 @@ class Runtime:
         """The estimator's anchor features (of the chunk in execution's observation)."""
         return self._anchor
 
-    def record_score(self, row: TickRecord, score: float) -> None:
-        """Tick order 2 (only when :attr:`score_due`): the estimator's score of this tick's observation."""
-        row.score = float(score)
+    def record_score(self, row: TickRecord, score: float | str) -> None:
+        """Tick order 2 (only when :attr:`score_due`): the estimator's score of this tick's observation;
+        a non-finite score, or a string (what the estimator raised), is counted as a failure and not scored."""
+        value = None if isinstance(score, str) else float(score)
+        if value is None or not np.isfinite(value):
+            self.accounting.estimator_failure(row.tick, score if isinstance(score, str) else f"non-finite score {value}")
+            return
+        row.score = value
         self.scheduler.observe_score(row.score)
 
     def finish_tick(self, observation: Any, row: TickRecord) -> np.ndarray:
@@ -197,14 +230,32 @@ class Runtime:
         job = self.clock.submit(lambda: self.policy_fn(request), sched.delay_steps)
         self._job = (job, rec, observation)
 
-    def _arrive(self, tick: int) -> int:
-        job, rec, observation = self._job
-        self._job = None
+    def _checked(self, job: Job) -> tuple[np.ndarray, Any]:
+        """The job's (actions, features), or ValueError saying why the chunk cannot be executed."""
         result: ChunkResult = job.result()
         actions = np.asarray(result.actions, dtype=np.float32)
-        if actions.ndim != 2 or len(actions) != self.scheduler.horizon:
-            raise ValueError(f"policy returned a chunk of shape {actions.shape}; expected "
-                             f"({self.scheduler.horizon}, action_dim)")
+        want = (self.scheduler.horizon, self._action_dim or (actions.shape[-1] if actions.ndim == 2 else -1))
+        if actions.shape != want:
+            raise ValueError(f"chunk of shape {tuple(actions.shape)}; expected ({want[0]}, "
+                             f"{'action_dim' if self._action_dim is None else self._action_dim})")
+        if not np.isfinite(actions).all():
+            raise ValueError(f"chunk with {int((~np.isfinite(actions)).sum())} non-finite values")
+        return actions, result.features
+
+    def _arrive(self, tick: int) -> int | None:
+        job, rec, observation = self._job
+        self._job = None
+        try:
+            actions, features = self._checked(job)
+        except Exception as err:  # rejected: never executed; the buffer goes on, the scheduler asks again
+            self.accounting.reject(rec, tick, f"{type(err).__name__}: {err}")
+            self._failures += 1
+            if self._failures >= self.max_failures:
+                self.accounting.stopped = (f"{self._failures} inferences in a row rejected, the last at tick {tick}: "
+                                           f"{rec.rejected}")
+                raise RuntimeStopped(self.accounting.stopped) from err
+            return None
+        self._failures, self._action_dim = 0, actions.shape[1]
         elapsed = tick - rec.start_tick
         overlap = merge_chunk(self.buffer, actions, self.scheduler.merge_rule, beta=self.scheduler.beta,
                               elapsed_steps=elapsed)
@@ -213,7 +264,7 @@ class Runtime:
         if self.scheduler.uses_estimator:
             # the anchor is the inference's own observation: cached from the policy's forward
             from_policy = getattr(self.estimator, "anchor_from_policy", True)
-            self._anchor = (result.features if from_policy and result.features is not None
+            self._anchor = (features if from_policy and features is not None
                             else self.estimator.encode(observation))
         self._arrival_tick, self._chunk_id = tick, rec.chunk_id
         return rec.chunk_id
@@ -265,23 +316,35 @@ def run_episode(env: Any, runtime: Runtime, max_steps: int,
     return run_episodes([env], [runtime], max_steps, on_step=hooks)[0]
 
 
-def score_all(runtimes: list[Runtime], observations: list[Any]) -> list[float]:
+def _score_one(rt: Runtime, observation: Any) -> float | str:
+    try:
+        return float(rt.estimator.score(rt.anchor, observation))
+    except Exception as err:  # counted by record_score; the gap schedule goes on
+        return f"{type(err).__name__}: {err}"
+
+
+def score_all(runtimes: list[Runtime], observations: list[Any]) -> list[float | str]:
     """The estimator scores of several runtimes' observations against their anchors: one batched call
     per group of estimators that share a ``batch_key`` and have ``score_batch(anchors, observations)``
-    (e.g. ``eventvla.runtime.api.BundleEstimator``), one ``score`` call each otherwise."""
-    scores: list[float | None] = [None] * len(runtimes)
+    (e.g. ``eventvla.runtime.api.BundleEstimator``), one ``score`` call each otherwise. A score that
+    could not be computed is the error's text (:meth:`Runtime.record_score` counts it); a batch that
+    fails is scored one by one, so one bad observation costs only its own score."""
+    scores: list[float | str | None] = [None] * len(runtimes)
     groups: dict[Any, list[int]] = {}
     for i, rt in enumerate(runtimes):
         key = getattr(rt.estimator, "batch_key", None)
         if key is None or not hasattr(rt.estimator, "score_batch"):
-            scores[i] = float(rt.estimator.score(rt.anchor, observations[i]))
+            scores[i] = _score_one(rt, observations[i])
         else:
             groups.setdefault(key, []).append(i)
     for idx in groups.values():
         est = runtimes[idx[0]].estimator
-        for i, value in zip(idx, est.score_batch([runtimes[i].anchor for i in idx], [observations[i] for i in idx]),
-                            strict=True):
-            scores[i] = float(value)
+        try:
+            values = est.score_batch([runtimes[i].anchor for i in idx], [observations[i] for i in idx])
+        except Exception:
+            values = [_score_one(runtimes[i], observations[i]) for i in idx]
+        for i, value in zip(idx, values, strict=True):
+            scores[i] = value if isinstance(value, str) else float(value)
     return scores
 
 
@@ -293,8 +356,9 @@ def run_episodes(envs: list[Any], runtimes: list[Runtime], max_steps: int,
     estimator scores of all runtimes due to score are computed together (:func:`score_all`), so
     that a batching estimator answers them in one forward; policies that batch their requests
     (``eventvla.runtime.api.BatchedPolicy``) likewise answer every request of a tick together. An
-    environment that is ``done`` stops; the others go on. With one environment this is
-    :func:`run_episode`.
+    environment that is ``done`` stops, and so does one whose runtime stopped (:class:`RuntimeStopped`:
+    its robot is left holding; ``summary["stopped"]`` says why); the others go on. With one
+    environment this is :func:`run_episode`.
 
     Args:
         envs, runtimes: One runtime per environment (each is reset here).
@@ -310,12 +374,17 @@ def run_episodes(envs: list[Any], runtimes: list[Runtime], max_steps: int,
     for tick in range(max_steps):
         if not active:
             break
-        rows = {i: runtimes[i].begin_tick(obs[i]) for i in active}
-        due = [i for i in active if runtimes[i].score_due]
+        rows = {}
+        for i in active:
+            try:
+                rows[i] = runtimes[i].begin_tick(obs[i])
+            except RuntimeStopped:
+                continue  # stopped safely: this episode ends here, holding
+        due = [i for i in rows if runtimes[i].score_due]
         for i, score in zip(due, score_all([runtimes[i] for i in due], [obs[i] for i in due]), strict=True):
             runtimes[i].record_score(rows[i], score)
         still = []
-        for i in active:
+        for i in rows:
             action = runtimes[i].finish_tick(obs[i], rows[i])
             actions[i].append(action)
             obs[i] = envs[i].step(action)

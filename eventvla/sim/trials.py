@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from eventvla.io import rounded
+from eventvla.runtime.latency import LatencyConfig
 from eventvla.sim.closed_loop import Replayer, ReplayError, VideoOptions
 from eventvla.sim.methods import METHOD_TRIGGERS, SETTINGS, STAGES
 
@@ -61,6 +62,9 @@ class TrialSettings:
         noise_scale: Scale of the policy's flow noise (``PolicyHandle.noise_scale``): 1 = pi05's standard
             normal sampling; 0 = the deterministic flow from zero noise (measured in the README).
         video: The optional mp4s (the first ``video.trials`` trials of each cell).
+        latency: The simulated inference latency (``eventvla.runtime.latency``): ``fixed`` (exactly d,
+            the default), ``jitter``, ``spikes`` or ``trace``; each trial draws its delays with its own seed
+            and records them.
         batch_trials: Trials of one (method, setting) run in lockstep in one process, their policy
             requests and estimator scores batched (``Replayer.run_trials``); 1 = one trial at a time.
             A trial's record does not depend on it beyond float rounding.
@@ -79,6 +83,7 @@ class TrialSettings:
     render_size: int = 128
     noise_scale: float = 1.0
     video: VideoOptions = dataclasses.field(default_factory=VideoOptions)
+    latency: LatencyConfig = dataclasses.field(default_factory=LatencyConfig)
     batch_trials: int = 20
     overwrite: bool = False
 
@@ -114,6 +119,8 @@ def fingerprint(cfg: TrialSettings) -> str:
         doc["chunk_source"] = cfg.chunk_source
     if cfg.noise_scale != 1.0:
         doc["noise_scale"] = float(cfg.noise_scale)
+    if not cfg.latency.is_fixed:  # (absent for the fixed latency: folders written before the key still resume)
+        doc["latency"] = dataclasses.asdict(cfg.latency)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -147,7 +154,7 @@ def pending(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: str
             continue
         if found != digest:
             raise ReplayError(f"{path}: made with other parameters (bundle, policy, chunk_source, seed, time_limit_s, "
-                              f"delay_steps, render_size or noise_scale; fingerprint {found} != {digest}); use another output_dir "
+                              f"delay_steps, render_size, noise_scale or latency; fingerprint {found} != {digest}); use another output_dir "
                               "or overwrite=true")
     return todo
 
@@ -171,7 +178,7 @@ def _run_group(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: 
               if cfg.video.enabled and j.trial < cfg.video.trials else None for j in jobs]
     records = _WORKER["replayer"].run_trials(method, setting, [j.trial for j in jobs], seed=cfg.seed,
                                              time_limit_s=cfg.time_limit_s, delay_steps=cfg.delay_steps,
-                                             video=cfg.video, video_paths=videos)
+                                             video=cfg.video, video_paths=videos, latency=cfg.latency)
     paths = []
     for job, record in zip(jobs, records, strict=True):
         record["fingerprint"] = digest

@@ -138,6 +138,25 @@ def test_lockstep_trials_equal_one_at_a_time(run_dir, method):  # noqa: F811
             assert scores and np.allclose(*zip(*scores, strict=True), atol=1e-4)
 
 
+def test_trials_under_a_latency_model_record_their_delays(run_dir):  # noqa: F811
+    from eventvla.runtime.latency import LatencyConfig
+    from eventvla.sim.trials import TrialSettings, fingerprint
+
+    rep = Replayer(run_dir / "bundle", run_dir / "finetune/final")
+    spikes = LatencyConfig(kind="spikes", spike_prob=0.5, spike_factor=3.0)
+    recs = rep.run_trials("gap45", "static_obstacle", [0, 1], seed=3, time_limit_s=3.0, latency=spikes)
+    for rec in recs:
+        sampled = rec["latency"]["sampled"]
+        assert len(sampled) == rec["accounting"]["inferences"] and set(sampled) <= {5, 15}
+        arrived = [c for c in rec["chunks"] if c["arrival_tick"] is not None]
+        assert [c["delay_steps"] for c in arrived] == sampled[:len(arrived)]
+        assert rec["accounting"]["deadline_misses"] == sum(d > 5 for d in sampled[:len(arrived)])
+        assert np.isfinite(rec["actions"]).all()
+    assert "latency" not in rep.run_trial("gap45", "static_obstacle", trial=0, seed=3, time_limit_s=0.5)
+    base = dict(bundle_dir=str(run_dir / "bundle"), policy_dir=str(run_dir / "finetune/final"))
+    assert fingerprint(TrialSettings(**base)) != fingerprint(TrialSettings(**base, latency=spikes))
+
+
 def test_smoothness_of_a_known_trajectory():
     t = np.arange(10) / 30.0
     cubic = np.stack([t**3, np.zeros(10), np.zeros(10), np.zeros(10)], axis=1)
