@@ -136,8 +136,9 @@ class BundleEstimator:
 
 def answer_requests(policy: Any, requests: list[InferenceRequest], seeds: list[int], task: str | None = None,
                     frames: list[dict] | None = None) -> list[ChunkResult]:
-    """Chunks for several inference requests from a ``PolicyHandle``: the unguided ones in one batched
-    forward, RTC-guided ones (their leftovers differ in length) one at a time.
+    """Chunks for several inference requests from a ``PolicyHandle``, in one batched forward per group of
+    requests that the policy can answer together: the unguided ones, and RTC-guided ones with the same
+    delay, execution horizon and leftover length (lockstep trials of one schedule request alike).
 
     The flow noise of request r is seeded by ``(seeds[r], r.chunk_id)`` alone, so a request gets the
     same noise whatever it is batched with; the leftover arrives in robot units and is mapped into the
@@ -148,20 +149,21 @@ def answer_requests(policy: Any, requests: list[InferenceRequest], seeds: list[i
     """
     frames = frames or [observation_frame(r.observation, policy.cameras, task) for r in requests]
     out: list[ChunkResult | None] = [None] * len(requests)
-    plain = [i for i, r in enumerate(requests) if r.inference_delay is None]
-    groups = [plain] if plain else []
-    groups += [[i] for i, r in enumerate(requests) if r.inference_delay is not None]
-    for idx in groups:
+    groups: dict[tuple, list[int]] = {}
+    for i, r in enumerate(requests):
+        left = None if r.prev_chunk_left_over is None else len(r.prev_chunk_left_over)
+        key = () if r.inference_delay is None else (r.inference_delay, r.execution_horizon, left)
+        groups.setdefault(key, []).append(i)
+    for key, idx in groups.items():
         batch = policy.make_batch([frames[i] for i in idx])
         noise = policy.flow_noise([seeds[i] * 1_000_003 + requests[i].chunk_id for i in idx])
         kwargs = {}
-        request = requests[idx[0]]
-        if request.inference_delay is not None:  # one guided request
-            left = request.prev_chunk_left_over
-            if left is not None:  # robot units -> the model frame of this request's state
-                left = policy.actions_to_model(torch.as_tensor(left).unsqueeze(0), batch.raw_state)
-            kwargs = {"inference_delay": request.inference_delay, "execution_horizon": request.execution_horizon,
-                      "prev_chunk_left_over": left}
+        if key:  # guided (RTC)
+            left = None
+            if key[2] is not None:  # robot units -> the model frame of each request's own state
+                left = policy.actions_to_model(
+                    torch.stack([torch.as_tensor(requests[i].prev_chunk_left_over) for i in idx]), batch.raw_state)
+            kwargs = {"inference_delay": key[0], "execution_horizon": key[1], "prev_chunk_left_over": left}
         result = policy.predict_chunk(batch, noise, **kwargs)
         for row, i in enumerate(idx):
             out[i] = ChunkResult(actions=result.actions[row].cpu().numpy(), features=result.features[row:row + 1])

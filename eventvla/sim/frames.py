@@ -45,6 +45,9 @@ class LazyFrames(Mapping):
             self._cache[cam] = maker()
         return self._cache[cam]
 
+    def __contains__(self, cam: object) -> bool:  # (Mapping's would produce the frame to answer)
+        return cam in self._makers
+
     def __iter__(self) -> Iterator[str]:
         return iter(self._makers)
 

@@ -144,6 +144,7 @@ class World:
         geom = {g: name.geom(g).id for g in ("cube", "plate", "obstacle", "finger_left", "finger_right", "palm")}
         self._g = geom
         self._robot_geoms = np.array([geom["finger_left"], geom["finger_right"], geom["palm"]])
+        self._touch_geoms = frozenset(int(g) for g in (*self._robot_geoms, geom["cube"]))  # what may not touch the hand
         self.instruction = INSTRUCTIONS[cfg.task]
         self.layout: Layout | None = None
         self.perturbations: list[Perturbation] = []
@@ -329,13 +330,13 @@ class World:
         return {(int(a), int(b)) for a, b in self.data.contact.geom[:n]} if n else set()
 
     def _touching_obstacle(self) -> bool:
-        geoms = self.data.contact.geom[:self.data.ncon]
-        obstacle = self._g["obstacle"]
-        hit = (geoms == obstacle).any(axis=1)
-        if not hit.any():
-            return False
-        others = geoms[hit].ravel()
-        return bool(np.isin(others, [*self._robot_geoms, self._g["cube"]]).any())
+        # called on every physics substep with contacts: plain Python over the few contact pairs is
+        # about 4x faster here than numpy on a (ncon, 2) array
+        obstacle, touch = self._g["obstacle"], self._touch_geoms
+        for a, b in self.data.contact.geom[:self.data.ncon].tolist():
+            if (a == obstacle and b in touch) or (b == obstacle and a in touch):
+                return True
+        return False
 
     def _update_stages(self) -> None:
         la, t = self._latch, self.t

@@ -123,7 +123,7 @@ def test_methods_map_to_the_papers_schedulers(run_dir):  # noqa: F811
         scheduler_for(bundle, "ours")
 
 
-@pytest.mark.parametrize("method", ["event", "gap5"])
+@pytest.mark.parametrize("method", ["event", "gap5", "rtc"])
 def test_lockstep_trials_equal_one_at_a_time(run_dir, method):  # noqa: F811
     rep = Replayer(run_dir / "bundle", run_dir / "finetune/final", render_size=96)
     together = rep.run_trials(method, "dynamic_obstacle", [0, 1, 2], seed=5, time_limit_s=1.0)
