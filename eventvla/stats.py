@@ -6,7 +6,7 @@ A benchmark cell is k successes in n independent trials. Its 95 % Wilson interva
 
 which, unlike the normal approximation, stays inside [0, 1] and does not collapse to a point at
 0 or n successes (0 of 20 gives 0-16 %, not 0-0 %). Two cells whose intervals overlap are not told
-apart by these trials ("within noise" in the README and the report).
+apart by these trials ("within noise" in docs/results.md).
 
 Usage:
     wilson_interval(10, 20)              # (0.2993..., 0.7007...)

@@ -270,6 +270,13 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                                       pairs["current_frame"], cfg.batch_size, desc=desc)
         return pairs
 
+    if cfg.featdist.enabled and cfg.featdist.cameras:  # a bad camera name fails before any work
+        from eventvla.events.featdist import camera_subsets, choose_cameras
+
+        try:
+            choose_cameras({}, list(cfg.featdist.cameras), camera_subsets(store.cameras))
+        except ValueError as err:
+            raise CalibrationError(f"{err} (cameras of {events_dir}: {list(store.cameras)})") from err
     tasks = sorted({e["task"] for e in store.episodes})
     by_index = {int(e["episode_index"]): e for e in store.episodes}
     entries, distributions, sims, fd_entries, fd_sims = {}, {}, {}, {}, {}

@@ -60,7 +60,7 @@ class TrialSettings:
             image then goes through the recorder's JPEG and the importer's decode and resize, so the
             policy sees what it was trained on. 0 = render at the bundle's size, no JPEG.
         noise_scale: Scale of the policy's flow noise (``PolicyHandle.noise_scale``): 1 = pi05's standard
-            normal sampling; 0 = the deterministic flow from zero noise (measured in the README).
+            normal sampling; 0 = the deterministic flow from zero noise (measured in docs/results.md).
         video: The optional mp4s (the first ``video.trials`` trials of each cell).
         latency: The simulated inference latency (``eventvla.runtime.latency``): ``fixed`` (exactly d,
             the default), ``jitter``, ``spikes`` or ``trace``; each trial draws its delays with its own seed

@@ -5,8 +5,8 @@ RECORD=(sim_preset=default)
 IMPORT=(use_videos=false)  # PNG frames: training decodes them far faster than AV1 video on a CPU
 TRAIN_BASE=()  # conf/train_base.yaml: 10000 steps on the DART base corpus
 FINETUNE=(steps=600 checkpoint_every=200)
-EVENTS=(batch_size=32 "label_dims=[x,y]")  # the label on the table-plane path: see README "Event labels"
+EVENTS=(batch_size=32 "label_dims=[x,y]")  # the label on the table-plane path: docs/events.md, "Event labels"
 DECODER=(steps=2000)
 CALIBRATE=()
-BENCHMARK=(trials=20 video.enabled=true video.trials=1)  # one rollout video per method and setting
-BENCHMARK_EXPERT=(trials=10)
+BENCHMARK=(trials=40 video.enabled=true video.trials=1)  # 40 held-out trials a cell (95 % intervals about +-15 points); one video per cell
+BENCHMARK_EXPERT=(trials=40)
