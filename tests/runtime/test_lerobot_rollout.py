@@ -78,6 +78,9 @@ def test_event_config_refuses_another_strategy_and_a_missing_bundle(monkeypatch)
     assert EventInferenceConfig(bundle="runs/x/bundle").type == "event"
     with pytest.raises(InputError, match="needs --inference.bundle"):
         EventInferenceConfig()
+    assert EventInferenceConfig(bundle="runs/x/bundle", trigger="featdist").trigger == "featdist"
+    with pytest.raises(InputError, match="--inference.trigger='psychic'"):
+        EventInferenceConfig(bundle="runs/x/bundle", trigger="psychic")
 
 
 def test_exported_policy_names_its_type_and_sizes(lerobot_policy):
@@ -119,6 +122,15 @@ def test_event_engine_runs_an_episode_and_writes_outcome_and_accounting(run_dir,
     assert outcome["initial_wait_ticks"] == summary["initial_wait_ticks"] == acc["chunks"][0]["delay_steps"]
     assert summary["deadline_misses"] == 0 and summary["estimator_evaluations"] > 0
     assert json.loads((run_dir / "rollout_event_accounting.json").read_text())["summary"] == summary
+
+
+@pytest.mark.slow  # a second 2 s episode (15 s); the fast suite covers the option (config test) and the trigger
+def test_event_engine_runs_the_featdist_trigger(run_dir, lerobot_policy, tmp_path):  # (test_api featdist test)
+    accounting = tmp_path / "featdist_accounting.json"
+    args = [*event_args(run_dir)[:-1], f"--inference.accounting_path={accounting}", "--inference.trigger=featdist"]
+    record = rollout(tmp_path / "featdist", lerobot_policy, args)
+    assert record["accounting"]["summary"]["estimator_evaluations"] > 0
+    assert json.loads(accounting.read_text())["threshold"] == pytest.approx(0.3)  # featdist's, not the decoder's 0.075
 
 
 @pytest.mark.slow  # the second engine's 2 s episode (15 s); the fast suite runs the event engine's
