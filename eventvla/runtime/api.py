@@ -221,7 +221,6 @@ class BatchedPolicy:
     def __init__(self, policy: Any, task: str | None = None):
         self.policy, self.task = policy, task
         self._queue: list[tuple[InferenceRequest, int, dict, PendingChunk]] = []
-        self.forwards = 0
 
     def policy_fn(self, seed: int) -> PolicyFn:
         """The ``policy_fn`` of the runtime whose flow noise is seeded with ``seed``."""
@@ -241,7 +240,6 @@ class BatchedPolicy:
             return
         answers = answer_requests(self.policy, [q[0] for q in queue], [q[1] for q in queue], self.task,
                                   frames=[q[2] for q in queue])
-        self.forwards += 1
         for (_, _, _, pending), answer in zip(queue, answers, strict=True):
             pending.value = answer
 

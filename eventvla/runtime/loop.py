@@ -158,12 +158,8 @@ class Runtime:
     def step(self, observation: Any) -> np.ndarray:
         """One control tick: the action to send now (float32 (action_dim,))."""
         row = self.begin_tick(observation)
-        if self.score_due:
-            try:
-                score = self.estimator.score(self._anchor, observation)
-            except Exception as err:  # a failed estimator scores nothing: the gap schedule goes on
-                score = f"{type(err).__name__}: {err}"
-            self.record_score(row, score)
+        if self.score_due:  # a failed estimator scores nothing: the gap schedule goes on
+            self.record_score(row, _score_one(self, observation))
         return self.finish_tick(observation, row)
 
     # The tick in three parts, so that a caller stepping several runtimes in lockstep can score all of

@@ -220,7 +220,7 @@ class Replayer:
             batcher = BatchedPolicy(handle, task)
         with ExitStack() as stack:
             worlds, envs, controllers, frames, hooks = [], [], [], [], []
-            for trial in trials:
+            for trial, video_path in zip(trials, video_paths, strict=True):
                 trial_seed = int(seed) + int(trial)
                 wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
                                    seed=trial_seed, time_limit_s=time_limit_s)
@@ -241,7 +241,7 @@ class Replayer:
                     seed=trial_seed,
                     estimator=estimator, threshold=ORACLE_THRESHOLD if oracle else None, trigger=trigger))
                 trial_frames: list[np.ndarray] = []
-                hooks.append(None if video_paths[len(frames)] is None else
+                hooks.append(None if video_path is None else
                              (lambda _t, obs, _a, into=trial_frames: into.append(obs.images["front"])))
                 worlds.append(world), envs.append(env), controllers.append(ctl), frames.append(trial_frames)
             results = run_episodes(envs, [c.runtime for c in controllers], max_steps, on_step=hooks)
