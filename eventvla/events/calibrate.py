@@ -301,8 +301,8 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
         distributions[task] = {"static": static, "dynamic": dynamic}
         sims[task] = _simulate_task(model, store, static_eps, dyn_eps, by_index, threshold, H, d, fps, cfg)
         if cfg.featdist.enabled:
-            fd_entries[task], fd_sims[task] = _calibrate_featdist(store, task, static_eps, dyn_eps, by_index, meta,
-                                                                  held_out, H, d, fps, cfg)
+            fd_entries[task], fd_sims[task] = _calibrate_featdist(store, task, static, static_eps, dyn_eps, by_index,
+                                                                  meta, held_out, H, d, fps, cfg)
 
     decoder_dir = Path(cfg.decoder_dir)
     doc = {"percentile": cfg.percentile, "percentile_method": PERCENTILE_METHOD, "consecutive": cfg.consecutive,
@@ -334,12 +334,14 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
     return doc
 
 
-def _calibrate_featdist(store, task: str, static_eps: list[int], dyn_eps: list[int], by_index: dict[int, dict],
+def _calibrate_featdist(store, task: str, static: dict[str, np.ndarray], static_eps: list[int], dyn_eps: list[int],
+                        by_index: dict[int, dict],
                         meta: dict, held_out: set[int] | None, H: int, d: int, fps: float,
                         cfg: CalibrateConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     """One task's feature-distance estimator: cameras chosen by AUROC on the decoder's training
     episodes (all episodes without a split), the threshold as the percentile of static held-out scores
-    (the decoder's static episodes), the held-out AUROC of every camera subset, the trigger simulation."""
+    (the decoder's static pairs ``static``, index columns as loaded for its threshold), the held-out AUROC of
+    every camera subset, the trigger simulation."""
     from eventvla.events.featdist import (
         FeatureDistance,
         camera_subsets,
@@ -369,7 +371,6 @@ def _calibrate_featdist(store, task: str, static_eps: list[int], dyn_eps: list[i
         raise CalibrationError(str(err)) from err
     cams = subsets[chosen]
     heldout = aurocs(val_eps) if held_out is not None else selection
-    static = load_pairs(store, static_eps, cfg.anchor_stride, columns=("episode_index", "anchor_frame", "current_frame"))
     threshold = percentile_threshold(scores_from_ms(pair_camera_ms(store, static), cams), cfg.percentile)
     sim = _simulate_task(FeatureDistance(len(store.cameras), cams), store, static_eps, dyn_eps, by_index, threshold,
                          H, d, fps, cfg)

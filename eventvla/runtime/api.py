@@ -99,6 +99,9 @@ class BundleEstimator:
                 raise ValueError("trigger 'featdist' needs task= (its cameras are per task)")
             self.weights = torch.tensor(bundle.featdist_task(task)["weights"], dtype=torch.float32,
                                         device=self.device)
+        #: Estimators with equal keys score in one batch (:func:`eventvla.runtime.loop.score_all`).
+        self.batch_key = (id(self.module), trigger,
+                          None if self.weights is None else tuple(self.weights.tolist()))
 
     def images(self, observation: Any) -> torch.Tensor:
         """(1, n_cams, 3, h, w) float [0, 1] in the bundle's camera order."""
@@ -108,12 +111,6 @@ class BundleEstimator:
     def encode(self, observation: Any) -> torch.Tensor:
         with torch.no_grad():
             return self.module.encode(self.images(observation))
-
-    @property
-    def batch_key(self) -> tuple:
-        """Estimators with equal keys score in one batch (:func:`eventvla.runtime.loop.score_all`)."""
-        weights = None if self.weights is None else tuple(self.weights.tolist())
-        return id(self.module), self.trigger, weights
 
     def score(self, anchor: Any, observation: Any) -> float:
         return self.score_batch([anchor], [observation])[0]
