@@ -11,6 +11,9 @@ from __future__ import annotations
 STATE = "observation.state"
 #: The commanded action (lerobot's ``ACTION``).
 ACTION = "action"
+#: Privileged simulator state (lerobot's ``OBS_ENV_STATE``; pusht's keypoints): training-time
+#: supervision only, never a policy input.
+ENV_STATE = "observation.environment_state"
 #: The language instruction of a frame.
 TASK = "task"
 #: Camera features are ``observation.images.<camera>`` (lerobot's ``OBS_IMAGES`` + ".").

@@ -18,3 +18,6 @@ episode:
   info_topic: /episode/info
   metadata_name: episode
   filename_pattern: '(?P<task>pick_place|moving_target)/(?P<condition>static|dynamic)/'
+# Privileged scene state (cube xyz, plate xy, obstacle xy), logged by the sim at 30 Hz: training-time
+# supervision only (train-base's auxiliary loss). A log without the topic imports without the feature.
+environment_state: {topic: /sim/scene_state, field: position, max_age_s: 0.05}

@@ -117,6 +117,11 @@ class TopicMap:
             The first one is the reference camera of ``state_at=camera``.
         state: ``observation.state`` (stamps ``stamp.state``).
         action: ``action`` (stamps ``stamp.action``).
+        environment_state: Optional privileged state, ``observation.environment_state`` (stamps
+            ``stamp.environment_state``; empty topic: none). The sim world's ``/sim/scene_state``
+            (cube, plate and obstacle positions): supervision for training, never a policy input. Optional
+            per log: a log without messages on it imports without the feature (one dataset needs
+            it in every log or in none).
         events: Event name -> spec (feature ``event.<name>``).
         episode: Episode boundaries and metadata sources.
     """
@@ -131,8 +136,18 @@ class TopicMap:
     cameras: dict[str, CameraSpec] = field(default_factory=dict)
     state: VectorSpec = field(default_factory=VectorSpec)
     action: VectorSpec = field(default_factory=VectorSpec)
+    environment_state: VectorSpec = field(default_factory=VectorSpec)
     events: dict[str, EventSpec] = field(default_factory=dict)
     episode: EpisodeSpec = field(default_factory=EpisodeSpec)
+
+
+def vector_streams(tm: TopicMap) -> dict[str, VectorSpec]:
+    """The vector streams a topic map feeds, by stream name: ``state``, ``action`` and, when it has a
+    topic, ``environment_state``."""
+    out = {"state": tm.state, "action": tm.action}
+    if tm.environment_state.topic:
+        out["environment_state"] = tm.environment_state
+    return out
 
 
 @dataclass(frozen=True)

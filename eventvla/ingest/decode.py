@@ -16,11 +16,14 @@ import numpy as np
 
 from eventvla.episodes import CONDITIONS
 from eventvla.ingest import messages as M
-from eventvla.ingest.config import ImportConfig
+from eventvla.ingest.config import ImportConfig, vector_streams
 from eventvla.ingest.errors import LogError
 from eventvla.ingest.readers import RawMessage, read_log
 from eventvla.ingest.resample import event_frames, hold, latency_stats, make_grid, ok_runs
-from eventvla.keys import ACTION, STAMP_PREFIX, STATE, image_key
+from eventvla.keys import ACTION, ENV_STATE, STAMP_PREFIX, STATE, image_key
+
+#: The dataset feature of each vector stream.
+VECTOR_KEYS = {"state": STATE, "action": ACTION, "environment_state": ENV_STATE}
 
 
 @dataclass
@@ -59,8 +62,8 @@ def decode_log(path: Path, cfg: ImportConfig) -> LogResult:
         LogError: the log (or, without ``skip_bad``, one of its episodes) is bad.
     """
     tm = cfg.topic_map
-    streams = {**{name: c.topic for name, c in tm.cameras.items()}, "state": tm.state.topic,
-               "action": tm.action.topic}
+    streams = {**{name: c.topic for name, c in tm.cameras.items()},
+               **{name: spec.topic for name, spec in vector_streams(tm).items()}}
     for name, topic in streams.items():
         if not topic:
             raise LogError(str(path), f"topic map {tm.name!r} gives no topic for stream {name!r}")
@@ -74,6 +77,8 @@ def decode_log(path: Path, cfg: ImportConfig) -> LogResult:
         by_topic.setdefault(m.topic, []).append(m)
     for msgs in by_topic.values():
         msgs.sort(key=lambda m: m.log_time_ns)  # a linear MCAP scan yields chunk order, not time order
+    if "environment_state" in streams and not by_topic.get(streams["environment_state"]):
+        del streams["environment_state"]  # optional: a log without it imports without the feature
     for name, topic in streams.items():
         if not by_topic.get(topic):
             raise LogError(str(path), f"missing topic {topic} (stream {name!r} of topic map {tm.name!r}); "
@@ -196,7 +201,7 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
                                    f"{j}: {first[1:]} -> {sig[1:]}", i)
             samples[name] = msgs
         else:
-            spec = tm.state if name == "state" else tm.action
+            spec = vector_streams(tm)[name]
             samples[name] = _vectors(path, i, topic, spec, msgs, names_out, name)
 
     grid = make_grid(stamps, tm.fps, tm.grid_phase)
@@ -205,7 +210,7 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
     held, ok, missing = {}, {}, {}
     # cameras first: with state_at=camera the state is sampled at the reference camera's image stamps
     for name in sorted(streams, key=lambda n: n not in tm.cameras):
-        spec = tm.cameras.get(name) or (tm.state if name == "state" else tm.action)
+        spec = tm.cameras.get(name) or vector_streams(tm)[name]
         at = grid
         if name == "state" and tm.state_at == "camera" and tm.cameras:
             ref = next(iter(tm.cameras))
@@ -242,8 +247,7 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
                 size = tuple(tm.cameras[name].image_size or tm.image_size)
                 frames[image_key(name)] = _images(path, i, streams[name], samples[name], index, size)
             else:
-                key = STATE if name == "state" else ACTION
-                frames[key] = samples[name][index].astype(np.float32)
+                frames[VECTOR_KEYS[name]] = samples[name][index].astype(np.float32)
             frames[STAMP_PREFIX + name] = ((stamps_ns[name][index] - origin_ns) * 1e-9).reshape(-1, 1)
         if cfg.on_gap == "keep":
             frames["valid"] = ok_all[keep].astype(np.int8).reshape(-1, 1)

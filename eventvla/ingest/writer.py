@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 
 from eventvla.episodes import CONDITION_COLUMN, CONDITIONS, TASK_COLUMN, EpisodeInfo
-from eventvla.ingest.config import ImportConfig
+from eventvla.ingest.config import ImportConfig, vector_streams
 from eventvla.ingest.decode import Episode, LogResult, decode_log
 from eventvla.ingest.errors import EXIT_OK, EXIT_RECOVERED_WITH_LOSS, EXIT_SKIPPED, LogError
-from eventvla.keys import ACTION, STAMP_PREFIX, STATE, image_key
+from eventvla.keys import ACTION, ENV_STATE, STAMP_PREFIX, STATE, image_key
 
 
 @dataclass
@@ -116,7 +116,10 @@ def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
                                             "shape": (h, w, 3), "names": ["height", "width", "channels"]}
     out[STATE] = {"dtype": "float32", "shape": (len(names["state"]),), "names": names["state"]}
     out[ACTION] = {"dtype": "float32", "shape": (len(names["action"]),), "names": names["action"]}
-    for stream in [*tm.cameras, "state", "action"]:
+    if "environment_state" in names:
+        out[ENV_STATE] = {"dtype": "float32", "shape": (len(names["environment_state"]),),
+                          "names": names["environment_state"]}
+    for stream in [*tm.cameras, *vector_streams(tm)]:
         out[STAMP_PREFIX + stream] = {"dtype": "float64", "shape": (1,), "names": None}
     for event in tm.events:
         out[f"event.{event}"] = {"dtype": "int8", "shape": (1,), "names": None}
@@ -209,7 +212,7 @@ def write_dataset(root: Path, logs: list[Path], cfg: ImportConfig, on_log: Calla
 
 def check_names(first: Part, names: dict[str, list[str]], source: str) -> None:
     """Raises LogError when ``names`` (of the log ``source``) differ from those ``first`` was created with."""
-    for stream in ("state", "action"):
+    for stream in ("state", "action", "environment_state"):
         if names.get(stream) != first.names.get(stream):
             raise LogError(source, f"{stream} names {names.get(stream)} differ from {first.names.get(stream)} of "
                            f"{first.names_source}: one dataset needs the same names in every log "

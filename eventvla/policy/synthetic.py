@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from eventvla.episodes import EpisodeInfo, write_episode_infos
+from eventvla.keys import ENV_STATE
 
 NAMES = ["x", "y", "z", "gripper"]
 TASK = "move to the target"
@@ -41,8 +42,11 @@ def _render(target: np.ndarray, state: np.ndarray, size: int) -> tuple[np.ndarra
 
 def make_synthetic_dataset(root: Path | str, n_static: int, n_dynamic: int, frames: int = 90, fps: int = 30,
                            image_size: int = 64, seed: int = 0, speed_per_frame: float = 0.02,
-                           reaction_frames: int = 6) -> Path:
-    """Writes a LeRobot v3 dataset (images, not videos) plus the eventvla sidecar; returns ``root``."""
+                           reaction_frames: int = 6, environment_state: bool = False) -> Path:
+    """Writes a LeRobot v3 dataset (images, not videos) plus the eventvla sidecar; returns ``root``.
+
+    With ``environment_state``, the target's xy is also written as ``observation.environment_state``
+    (the privileged state an auxiliary loss regresses)."""
     from eventvla.lerobot_datasets import create_lerobot_dataset
 
     root = Path(root)
@@ -55,6 +59,8 @@ def make_synthetic_dataset(root: Path | str, n_static: int, n_dynamic: int, fram
         "action": {"dtype": "float32", "shape": (4,), "names": NAMES},
         "event.perturbation": {"dtype": "int8", "shape": (1,), "names": None},
     }
+    if environment_state:
+        features[ENV_STATE] = {"dtype": "float32", "shape": (2,), "names": ["target_x", "target_y"]}
     ds = create_lerobot_dataset(repo_id=f"local/{root.name}", fps=fps, features=features, root=root,
                                 robot_type="gantry", use_videos=False)
     rng = np.random.default_rng(seed)
@@ -77,9 +83,12 @@ def make_synthetic_dataset(root: Path | str, n_static: int, n_dynamic: int, fram
             near = np.linalg.norm(delta) < 0.03
             action = np.r_[state[:3] + step, 0.0 if near else 1.0].astype(np.float32)
             front, wrist = _render(target, state, image_size)
-            ds.add_frame({"observation.images.front": front, "observation.images.wrist": wrist,
-                          "observation.state": state.astype(np.float32), "action": action,
-                          "event.perturbation": np.array([int(t == jump)], np.int8), "task": TASK})
+            frame = {"observation.images.front": front, "observation.images.wrist": wrist,
+                     "observation.state": state.astype(np.float32), "action": action,
+                     "event.perturbation": np.array([int(t == jump)], np.int8), "task": TASK}
+            if environment_state:
+                frame[ENV_STATE] = target[:2].astype(np.float32)
+            ds.add_frame(frame)
             state = np.r_[action[:3], state[3] + 0.5 * (action[3] - state[3])]
         ds.save_episode()
         infos.append(EpisodeInfo(episode_index=ep, task="reach", instruction=TASK,

@@ -22,6 +22,7 @@ from pathlib import Path
 from eventvla.errors import InputError
 from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
+from eventvla.policy.auxiliary import AuxSettings
 from eventvla.policy.variants import PolicyConfig
 from eventvla.training import (
     RUN_CONFIG,
@@ -46,6 +47,7 @@ RESUMABLE_FIELDS = ("steps", "checkpoint_every", "keep_checkpoints", "log_every"
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
 METRICS = "metrics.jsonl"
+AUX_HEAD = "aux_head.safetensors"
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,9 @@ class TrainConfig:
             target under it (relative dx = 0 in base units need not be 0 in the demos'), so a
             fine-tune with the dataset's stats first spends its steps undoing that.
         augment: Training-time image augmentation (random shifts); inference never augments.
+        aux: Privileged auxiliary supervision (off by default): regress ``aux.feature`` (the sim's
+            scene state) from the vision tokens through a head outside the policy; off, with a
+            message, when the dataset has no such feature (:mod:`eventvla.policy.auxiliary`).
     """
 
     dataset_dir: str = "runs/sim/dataset"
@@ -126,6 +131,7 @@ class TrainConfig:
     cache_in_memory: bool = True
     normalization: str = "auto"
     augment: AugmentSettings = field(default_factory=AugmentSettings)
+    aux: AuxSettings = field(default_factory=AuxSettings)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
@@ -147,6 +153,7 @@ def train(cfg: TrainConfig) -> Path:
     from eventvla.io import atomic_dir, is_done, mark_done
     from eventvla.policy import adapter
     from eventvla.policy.augment import ImageAugment
+    from eventvla.policy.auxiliary import build_auxiliary
     from eventvla.policy.data import (
         balanced_by_task,
         batch_for_policy,
@@ -215,8 +222,18 @@ def train(cfg: TrainConfig) -> Path:
                            cfg.lora.target_modules or adapter.DEFAULT_LORA_TARGETS)
     policy = handle.policy
     policy.train()
+    try:
+        aux, aux_off = build_auxiliary(cfg.aux, dataset, handle.feature_shape, seed=cfg.seed)
+    except ValueError as err:
+        raise TrainError(f"dataset_dir={cfg.dataset_dir}: {err}") from err
+    if aux is not None:
+        aux.to(accelerator.device).train()
+    elif cfg.aux.weight > 0 and accelerator.is_main_process:
+        tqdm.write(aux_off)
     params = [p for p in policy.parameters() if p.requires_grad]
     names = [n for n, p in policy.named_parameters() if p.requires_grad]
+    if aux is not None:
+        params += list(aux.head.parameters())
     o = cfg.optim
     optimizer = torch.optim.AdamW(params, lr=o.lr, betas=(o.beta1, o.beta2), eps=o.eps, weight_decay=o.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(o.warmup_steps, cfg.steps, o.final_lr_ratio))
@@ -227,26 +244,31 @@ def train(cfg: TrainConfig) -> Path:
     if len(loader) == 0:
         raise TrainError(f"dataset_dir={cfg.dataset_dir}: {len(items)} frames < batch_size={cfg.batch_size}")
     model, optimizer, loader, scheduler = accelerator.prepare(policy, optimizer, loader, scheduler)
+    aux_model = accelerator.prepare(aux) if aux is not None else None  # DDP syncs the head's gradients too
     augment = ImageAugment(cfg.augment, seed=cfg.seed + accelerator.process_index)
 
     step, seen = 0, set()
     last = _last_checkpoint(out)
     if cfg.resume and last is not None:
-        step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler)
+        step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler, aux)
         _truncate_metrics(out / METRICS, step)
     run_info = {"dataset_root": str(Path(cfg.dataset_dir).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
                 "episodes_by_task": dict(cfg.episodes_by_task), "balance_tasks": cfg.balance_tasks,
                 "frames": len(dataset), "frames_per_epoch": len(items),
                 "trainable_parameters": sum(p.numel() for p in params),
                 "total_parameters": handle.num_parameters(), "resumed_from_step": step,
-                "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px}}
+                "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px},
+                "aux": ({"feature": cfg.aux.feature, "weight": cfg.aux.weight, "names": aux.names,
+                         "head_parameters": sum(p.numel() for p in aux.head.parameters())}
+                        if aux is not None else {"off": aux_off})}
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         save_resolved(cfg, out)
 
     bar = tqdm(total=cfg.steps, initial=step, desc=f"{'finetune' if cfg.lora.enabled else 'train'}",
                disable=not accelerator.is_local_main_process, dynamic_ncols=True)
-    t0, window_loss, window_n = time.perf_counter(), 0.0, 0
+    t0, window_loss, window_aux, window_n = time.perf_counter(), 0.0, 0.0, 0
+    n_cams = len(handle.cameras)
     epoch = step // len(loader)
     stop_at = min(cfg.steps, step + cfg.max_steps_per_run) if cfg.max_steps_per_run else cfg.steps
     while step < stop_at:
@@ -257,7 +279,13 @@ def train(cfg: TrainConfig) -> Path:
             seen.update(int(e) for e in raw["episode_index"].tolist())
             batch = handle.preprocess(augment(batch_for_policy(raw, handle.cameras), handle.cameras))
             with accelerator.accumulate(model):
-                loss, _ = model(batch)
+                with adapter.projector_outputs(policy, keep_grad=True) as captured:
+                    loss, _ = model(batch)
+                if aux is not None:
+                    feats = adapter.camera_features(captured, n_cams, len(raw["episode_index"]))
+                    aux_loss = aux_model(feats, raw[cfg.aux.feature])
+                    window_aux += float(aux_loss.detach())
+                    loss = loss + cfg.aux.weight * aux_loss
                 accelerator.backward(loss)
                 if o.grad_clip_norm > 0:
                     accelerator.clip_grad_norm_(params, o.grad_clip_norm)
@@ -271,15 +299,17 @@ def train(cfg: TrainConfig) -> Path:
                 mean = accelerator.gather(torch.tensor([window_loss / window_n], device=accelerator.device)).mean()
                 record = {"step": step, "loss": float(mean), "lr": scheduler.get_last_lr()[0],
                           "elapsed_s": round(time.perf_counter() - t0, 3)}
+                if aux is not None:  # "loss" is the total; "aux_loss" the unweighted auxiliary MSE
+                    record["aux_loss"] = round(window_aux / window_n, 6)
                 bar.set_postfix(loss=f"{record['loss']:.4f}")
                 if accelerator.is_main_process:
                     with open(out / METRICS, "a") as f:
                         f.write(json.dumps(record) + "\n")
-                window_loss, window_n = 0.0, 0
+                window_loss, window_aux, window_n = 0.0, 0.0, 0
             if step % cfg.checkpoint_every == 0 or step == stop_at:
                 accelerator.wait_for_everyone()
                 if accelerator.is_main_process:
-                    _save_checkpoint(out, step, policy, names, optimizer, scheduler, seen, cfg.keep_checkpoints)
+                    _save_checkpoint(out, step, policy, names, optimizer, scheduler, seen, cfg.keep_checkpoints, aux)
             if step >= stop_at:
                 break
         epoch += 1
@@ -309,7 +339,7 @@ def _feature_mismatch(handle, features: dict) -> str:
     return ""
 
 
-def _save_checkpoint(out: Path, step: int, policy, names, optimizer, scheduler, seen, keep: int) -> Path:
+def _save_checkpoint(out: Path, step: int, policy, names, optimizer, scheduler, seen, keep: int, aux=None) -> Path:
     from safetensors.torch import save_file
 
     from eventvla.io import atomic_dir, atomic_write_json
@@ -319,6 +349,9 @@ def _save_checkpoint(out: Path, step: int, policy, names, optimizer, scheduler, 
     params = dict(policy.named_parameters())
     with atomic_dir(target, overwrite=True) as tmp:
         save_file({n: params[n].detach().cpu().contiguous() for n in names}, str(tmp / "trainable.safetensors"))
+        if aux is not None:  # the training-only head: in the resumable checkpoint, never in final/
+            save_file({n: p.detach().cpu().contiguous() for n, p in aux.head.state_dict().items()},
+                      str(tmp / AUX_HEAD))
         save_training_state(tmp, optimizer, scheduler, {"step": step, "episodes_seen": sorted(seen)})
     atomic_write_json(root / LAST, {"checkpoint": target.name, "step": step})
     for old in sorted(root.glob("step_*"))[:-keep]:
@@ -334,7 +367,7 @@ def _last_checkpoint(out: Path) -> Path | None:
     return path if (path / STATE_JSON).is_file() else None
 
 
-def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[int, set]:
+def _load_checkpoint(path: Path, policy, names, optimizer, scheduler, aux=None) -> tuple[int, set]:
     import torch
     from safetensors.torch import load_file
 
@@ -347,6 +380,11 @@ def _load_checkpoint(path: Path, policy, names, optimizer, scheduler) -> tuple[i
     with torch.no_grad():
         for n, w in weights.items():
             params[n].copy_(w.to(params[n].device))
+    if aux is not None:
+        if not (path / AUX_HEAD).is_file():
+            raise TrainError(f"{path}: no {AUX_HEAD}, but this run trains an auxiliary head; "
+                             "use a new output_dir or resume=false")
+        aux.head.load_state_dict(load_file(str(path / AUX_HEAD)))
     counters = load_training_state(path, optimizer, scheduler, error=TrainError)  # safetensors + JSON, no pickle
     return int(counters["step"]), set(counters.get("episodes_seen", []))
 

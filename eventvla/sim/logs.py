@@ -36,6 +36,7 @@ TOPICS = {
     "/episode/info": STRING,
     "/sim/perturbation": STRING,
     "/teleop/dart_offset": JOINTS,  # only in DART recordings (RecordConfig.dart)
+    "/sim/scene_state": JOINTS,  # privileged: cube, plate and obstacle positions (training supervision)
 }
 
 

@@ -84,6 +84,9 @@ class RecordConfig:
         condition: ``static``, ``dynamic`` or ``all``.
         episodes: Episodes per condition (for each task).
         seed: Seed of the first episode; episode ``i`` of a (task, condition) uses ``seed + i``.
+        dynamic_seed: Seed of the first dynamic episode (-1: ``seed``, so that static and dynamic
+            episode ``i`` share a layout draw); the base corpus sets its own, so that its dynamic
+            layouts are not its static ones.
         format: ``mcap``, ``bag`` or ``both``.
         image_size: Square camera images (pixels).
         layout: ``default``, ``wide`` (wider, mirrored) or ``scatter`` (anywhere; the base corpus).
@@ -101,6 +104,7 @@ class RecordConfig:
     condition: str = "all"
     episodes: EpisodeCounts = field(default_factory=EpisodeCounts)
     seed: int = 0
+    dynamic_seed: int = -1
     format: str = "mcap"
     image_size: int = 128
     layout: str = "default"
@@ -167,8 +171,9 @@ def jobs(cfg: RecordConfig) -> list[Job]:
             scenes = ["standing"] * getattr(cfg.episodes, condition)
             if (task, condition) == ("pick_place", "static"):
                 scenes += ["clear"] * cfg.episodes.static_clear + ["transport"] * cfg.episodes.static_transport
+            first = cfg.dynamic_seed if condition == "dynamic" and cfg.dynamic_seed >= 0 else cfg.seed
             for i, scene in enumerate(scenes):
-                seed = cfg.seed + i
+                seed = first + i
                 stem = str(Path(cfg.output_dir) / task / condition / f"ep{seed:06d}")
                 out.append(Job(task, condition, seed, i, stem, static_scene=scene))
     return out
@@ -192,7 +197,7 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     """Simulates one teleop episode and returns its messages and a summary (stages, events, time)."""
 
     from eventvla.sim.teleop import ScriptedTeleop
-    from eventvla.sim.world import JOINT_NAMES, WorldConfig
+    from eventvla.sim.world import JOINT_NAMES, SCENE_STATE_NAMES, WorldConfig
 
     wcfg = WorldConfig(task=job.task, condition=job.condition, image_size=cfg.image_size, seed=job.seed,
                        layout=cfg.layout, time_limit_s=cfg.time_limit_s, static_scene=job.static_scene)
@@ -225,6 +230,8 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
                                 frame_id=f"{cam}_camera", data=jpeg_bytes(img, cfg.jpeg_quality)))
         for t, pos, vel in world.joint_samples:
             msgs.append(joints("/joint_states", t, pos, vel))
+        msgs.append(Message("/sim/scene_state", ns(obs.t), ns(obs.t), names=SCENE_STATE_NAMES,
+                            position=tuple(float(x) for x in world.scene_state()), velocity=()))
         for p in world.perturbations[n_events:]:
             msgs.append(Message("/sim/perturbation", ns(p.t), text=json.dumps(p.to_json(), sort_keys=True)))
         n_events = len(world.perturbations)

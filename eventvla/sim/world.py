@@ -45,6 +45,10 @@ from eventvla.sim.scene import (
 
 CAMERAS = ("front", "wrist")
 JOINT_NAMES = ("x", "y", "z", "gripper")
+#: The privileged scene state the recorder logs on ``/sim/scene_state`` (metres): the cube's centre,
+#: the plate's centre on the table and the obstacle's (the operator's hand) foot. Training-only
+#: supervision (``observation.environment_state``); no policy reads it.
+SCENE_STATE_NAMES = ("cube_x", "cube_y", "cube_z", "plate_x", "plate_y", "obstacle_x", "obstacle_y")
 _SAMPLE_EVERY = PHYSICS_HZ // JOINT_STATE_HZ
 
 
@@ -287,6 +291,10 @@ class World:
     def scene_snapshot(self) -> dict[str, np.ndarray]:
         """Positions a (scripted) operator perceives: cube, plate, obstacle (copies)."""
         return {"cube": self.cube_pos(), "plate": self.plate_pos(), "obstacle": self.obstacle_pos()}
+
+    def scene_state(self) -> np.ndarray:
+        """The privileged scene state, float32 in :data:`SCENE_STATE_NAMES` order."""
+        return np.array([*self.cube_pos(), *self.plate_pos()[:2], *self.obstacle_pos()[:2]], np.float32)
 
     def grasped(self) -> bool:
         """Both fingers touch the cube."""

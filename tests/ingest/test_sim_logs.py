@@ -87,3 +87,27 @@ def test_a_normal_import_prints_one_result_line_and_no_traceback(sim_logs, tmp_p
     assert res.stderr.strip() == "", res.stderr[-2000:]  # no tty: no bar; nothing went wrong: nothing to say
     assert res.stdout.strip().splitlines() == [res.stdout.strip()]
     assert res.stdout.startswith("imported 2 episode(s)")
+
+
+def test_the_scene_state_imports_as_environment_state_matching_the_log(sim_logs, cfg_for, tmp_path):
+    """/sim/scene_state -> observation.environment_state, declared in info.json with its names; each row
+    is the logged sample it holds. Without the topic in the map the dataset has no such feature."""
+    from eventvla.ingest.messages import header_stamp_ns
+    from eventvla.keys import ENV_STATE
+    from eventvla.sim.world import SCENE_STATE_NAMES
+
+    path = sorted(sim_logs.rglob("*.mcap"))[0]
+    ep = decode_log(path, cfg_for([path])).episodes[0]
+    log = read_log(path, {"/sim/scene_state"})
+    by_stamp = {header_stamp_ns(m.msg): np.asarray(m.msg.position, np.float32) for m in log.messages}
+    origin = ep.summary["stamp_origin_ns"]
+    rows = ep.frames[ENV_STATE]
+    assert rows.shape == (ep.num_frames, len(SCENE_STATE_NAMES))
+    for row, stamp in zip(rows, ep.frames["stamp.environment_state"][:, 0], strict=True):
+        np.testing.assert_array_equal(row, by_stamp[origin + round(float(stamp) * 1e9)])
+    assert np.ptp(rows[:, 2]) > 0.02  # the cube is lifted: the state moves with the scene
+    import_logs(cfg_for([path]))
+    info = json.loads((tmp_path / "dataset" / "meta" / "info.json").read_text())
+    assert info["features"][ENV_STATE]["names"] == list(SCENE_STATE_NAMES)
+    without = decode_log(path, cfg_for([path], "topic_map.environment_state.topic=")).episodes[0]
+    assert ENV_STATE not in without.frames and without.num_frames == ep.num_frames

@@ -50,7 +50,13 @@ from eventvla.policy.adapter.checkpoints import (
     resolve_checkpoint,
     save_policy,
 )
-from eventvla.policy.adapter.features import ChunkOutput, VisionEncoder, camera_features, projector
+from eventvla.policy.adapter.features import (
+    ChunkOutput,
+    VisionEncoder,
+    camera_features,
+    projector,
+    projector_outputs,
+)
 from eventvla.policy.adapter.handle import PolicyHandle
 from eventvla.policy.adapter.lerobot_type import (
     LEROBOT_POLICY_TYPE,
@@ -67,6 +73,7 @@ __all__ = [
     "STATS_FILE", "TOKENIZER_SUBDIR", "ChunkOutput", "EventvlaPI05Config", "EventvlaPI05Policy", "PI05Config",
     "PI05Policy", "PolicyBatch", "PolicyCheckpointError", "PolicyHandle", "VisionEncoder", "build_policy",
     "camera_features", "export_lerobot_checkpoint", "handle_for_lerobot_policy", "load_policy", "projector",
+    "projector_outputs",
     "read_metadata", "resolve_checkpoint", "save_policy", "stats_from_json", "stats_to_json", "torch_dtype",
     # the parts that benchmarks/runtime_bundle_latency.py builds a meta-device pi05 from
     "_as_tensor_stats", "_construct", "_lerobot_config", "_make_processors", "_variant_swap",

@@ -28,10 +28,16 @@ def projector(policy: PI05Policy) -> nn.Module:
 
 
 @contextlib.contextmanager
-def projector_outputs(policy: PI05Policy) -> Iterator[list[torch.Tensor]]:
-    """The projector's outputs (detached, float32) of every forward run inside the block, in call order."""
+def projector_outputs(policy: PI05Policy, keep_grad: bool = False) -> Iterator[list[torch.Tensor]]:
+    """The projector's outputs (float32) of every forward run inside the block, in call order: detached,
+    or with ``keep_grad`` attached to the graph (a training-time auxiliary loss back-propagates
+    through them into the vision encoder)."""
     captured: list[torch.Tensor] = []
-    hook = projector(policy).register_forward_hook(lambda _m, _i, out: captured.append(out.detach().float()))
+
+    def keep(_module, _inputs, out: torch.Tensor) -> None:
+        captured.append(out.float() if keep_grad else out.detach().float())
+
+    hook = projector(policy).register_forward_hook(keep)
     try:
         yield captured
     finally:
