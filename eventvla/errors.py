@@ -13,6 +13,7 @@ Exit codes (the importer adds 3 and 4 for imports that succeeded with loss or sk
 | 0 | success |
 | 1 | bad input: a file, a field or a value (:class:`InputError`, :class:`MissingInputError`) |
 | 2 | configuration or usage error: unknown key, bad option, output exists (:class:`UsageError`) |
+| 5 | a closed-loop run whose runtime stopped safely (repeated inference failures, a dead worker): the outputs are written (:class:`RuntimeStoppedError`) |
 
 Usage:
     from eventvla.errors import InputError
@@ -28,6 +29,7 @@ from __future__ import annotations
 EXIT_OK = 0
 EXIT_BAD_INPUT = 1
 EXIT_USAGE = 2
+EXIT_RUNTIME_STOPPED = 5
 
 
 class EventvlaError(Exception):
@@ -67,3 +69,9 @@ class OutputExistsError(EventvlaError, FileExistsError):
     """The output already exists and the stage does not overwrite it (exit code 2)."""
 
     exit_code = EXIT_USAGE
+
+
+class RuntimeStoppedError(EventvlaError):
+    """Trials whose runtime stopped safely (exit code 5); their records and summary were written."""
+
+    exit_code = EXIT_RUNTIME_STOPPED

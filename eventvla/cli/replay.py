@@ -46,7 +46,8 @@ def register(app: typer.Typer) -> None:
         setting=static_obstacle|dynamic_obstacle|moving_target|moving_target_static,
         chunk_source=policy|expert (expert: the scripted teleoperator plans every chunk from the scene
         at the request, isolating the scheduler from the policy), trials=N seed=S time_limit_s=12
-        delay_steps=D. A rerun skips finished trials.
+        delay_steps=D latency.kind=fixed|jitter|spikes|trace. A rerun skips finished trials. Exit code 5
+        when a trial's runtime stopped safely (repeated inference failures); its record is written.
         """
         from eventvla.sim.replay import ReplayConfig
         from eventvla.sim.replay import replay as run
@@ -57,6 +58,13 @@ def register(app: typer.Typer) -> None:
                 f"{st} {_pct(s, st)}" for st in ("pick", "avoid", "place", "full"))
                 + f"; {s['inferences']:.1f} inferences, {s['events']:.1f} events per trial")
             typer.echo(f"summary: {Path(cfg.output_dir) / 'summary.json'}")
+            stopped = [t for t in s["per_trial"] if t["stopped"]]
+            if stopped:
+                from eventvla.errors import RuntimeStoppedError
+
+                raise RuntimeStoppedError(f"the runtime stopped safely in {len(stopped)} of {len(s['per_trial'])} "
+                                          f"trials (the robot held its last command); trial {stopped[0]['trial']}: "
+                                          f"{stopped[0]['stopped']}")
 
         execute("replay", ReplayConfig, report, overrides, print_config,
                 extra=as_overrides(bundle_dir=bundle, policy_dir=policy, output_dir=output))
@@ -70,8 +78,9 @@ def register(app: typer.Typer) -> None:
         task2.csv|md (moving target), smoothness.csv|md (jerk, transition jumps, executed actions per
         chunk), results.json, figures/aggregate.png and figures/execution_horizon.png. Keys:
         methods=[event,event_oracle,sync,...] settings=[...] chunk_source=policy|expert trials=20
-        workers=2 seed=S time_limit_s=12. Same seeds give the same tables on any machine (simulated
-        time). Examples:
+        workers=2 seed=S time_limit_s=12; robustness.latencies=[fixed,jitter,spikes] adds the robustness
+        table (robustness.md: success, starved ticks, deadline misses, largest command jump per latency
+        model). Same seeds give the same tables on any machine (simulated time). Examples:
         eventvla benchmark run_dir=runs/sim methods=[event,gap5] settings=[dynamic_obstacle] trials=4
         eventvla benchmark run_dir=runs/sim chunk_source=expert trials=10 output_dir=runs/sim/benchmark_expert
         """

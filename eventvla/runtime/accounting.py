@@ -46,6 +46,7 @@ class ChunkRecord:
         inference_s: Wall time of the policy call (0 in sim time unless measured).
         rejected: Why the chunk was rejected instead of joining the buffer (the policy raised, or
             returned non-finite values or the wrong shape); None: accepted (or not arrived).
+        delay_estimate: The scheduler's d_est when the inference started (adaptive margin; else None).
     """
 
     chunk_id: int
@@ -63,6 +64,7 @@ class ChunkRecord:
     jump_max_abs: float | None = None
     inference_s: float = 0.0
     rejected: str | None = None
+    delay_estimate: int | None = None
 
 
 @dataclass
@@ -95,6 +97,7 @@ class Accounting:
         self._last_action: np.ndarray | None = None
         self._pending_jump: int | None = None  # chunk whose first executed action is still to come
         self.estimator_failures: list[dict] = []
+        self.stale_frames: list[dict] = []
         self.stopped: str | None = None
 
     def reject(self, rec: ChunkRecord, tick: int, reason: str) -> None:
@@ -105,6 +108,11 @@ class Accounting:
     def estimator_failure(self, tick: int, reason: str) -> None:
         """An estimator evaluation that raised or returned a non-finite score (nothing was scored)."""
         self.estimator_failures.append({"tick": tick, "reason": reason})
+
+    def stale_frame(self, tick: int, age_s: float, refused: str) -> None:
+        """An observation whose frames were too old: nothing scored (``score``) or no inference started
+        from it (``inference``)."""
+        self.stale_frames.append({"tick": tick, "age_s": round(age_s, 4), "refused": refused})
 
     def start(self, cause: str, tick: int, gap_steps: int | None, planned_delay_steps: int) -> ChunkRecord:
         rec = ChunkRecord(len(self.chunks), cause, tick, gap_steps, planned_delay_steps)
@@ -152,6 +160,9 @@ class Accounting:
             "mean_inference_s": float(np.mean([c.inference_s for c in arrived])) if arrived else None,
             "rejected_chunks": sum(c.rejected is not None for c in self.chunks),
             "estimator_failures": len(self.estimator_failures),
+            "stale_frames": {"score": sum(f["refused"] == "score" for f in self.stale_frames),
+                             "inference": sum(f["refused"] == "inference" for f in self.stale_frames)},
+            "max_delay_steps": max((c.delay_steps for c in arrived), default=None),
             "stopped": self.stopped,
         }
 
@@ -159,6 +170,7 @@ class Accounting:
         return {"chunks": [dataclasses.asdict(c) for c in self.chunks],
                 "ticks": [dataclasses.asdict(t) for t in self.ticks],
                 "estimator_failures": list(self.estimator_failures),
+                "stale_frames": list(self.stale_frames),
                 "summary": self.summary()}
 
 

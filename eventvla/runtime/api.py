@@ -261,13 +261,19 @@ class Controller:
         trigger: The bundle's estimator that declares events: ``decoder`` (the learned event decoder,
             the paper's) or ``featdist`` (the training-free feature distance, with its own per-task
             threshold and cameras); ``event`` only.
-        **overrides: SchedulerConfig fields to change (e.g. ``gap_steps=5``, ``delay_steps=8``).
+        max_failures: Rejected inferences in a row after which the runtime stops safely.
+        max_frame_age_s: Oldest camera frames (the observation's ``image_age_s``) scored or sent to the
+            policy; None: no bound.
+        inference_timeout_s: Wall clock: an inference running longer stops the runtime (a hung worker).
+        **overrides: SchedulerConfig fields to change (e.g. ``gap_steps=5``, ``delay_steps=8``,
+            ``adaptive_margin=True``).
     """
 
     def __init__(self, bundle: Bundle | str | Path, policy: Any, scheduler: str | SchedulerConfig = "event",
                  task: str | None = None, clock: str | Clock = "wall", seed: int = 0,
                  hold_fn: Callable[[Any], np.ndarray] | None = None, estimator: Estimator | None = None,
-                 threshold: float | None = None, trigger: str = "decoder", **overrides: Any):
+                 threshold: float | None = None, trigger: str = "decoder", max_failures: int = 3,
+                 max_frame_age_s: float | None = None, inference_timeout_s: float | None = None, **overrides: Any):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         if isinstance(scheduler, SchedulerConfig):
             cfg = scheduler
@@ -285,13 +291,14 @@ class Controller:
                 policy = policy.rtc(enabled=True, execution_horizon=sched.execution_horizon)
             policy = policy_callable(policy, seed=seed, task=task)
         if isinstance(clock, str):
-            clock = make_clock(clock, cfg.control_hz, pace=False)
+            clock = make_clock(clock, cfg.control_hz, pace=False, timeout_s=inference_timeout_s)
         if not sched.uses_estimator:
             estimator = None
         elif estimator is None:
             estimator = BundleEstimator(self.bundle, trigger=trigger, task=task)
         self.scheduler_config = cfg
-        self.runtime = Runtime(sched, policy, estimator, clock, hold_fn=hold_fn)
+        self.runtime = Runtime(sched, policy, estimator, clock, hold_fn=hold_fn, max_failures=max_failures,
+                               max_frame_age_s=max_frame_age_s)
 
     def step(self, observation: Any) -> np.ndarray:
         """The action (action_dim,) float32 to send at this control tick."""

@@ -7,6 +7,7 @@
   a chunk is available when the worker is done. With ``pace=True`` ``next_tick`` sleeps to hold
   ``control_hz`` (a robot loop); with ``pace=False`` the caller's own loop sets the rate (the
   integrator's 30 Hz callback). Overruns (a tick that started more than one period late) are counted.
+  ``failure(job)`` says when the worker died or an inference ran past ``timeout_s``.
 
 Both hand out integer ticks; the runtime measures delays in ticks, so the accounting is the same.
 
@@ -17,9 +18,11 @@ Usage:
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -31,6 +34,7 @@ class Job:
     start_tick: int
     ready_tick: int | None = None  # sim time only
     future: Future | None = None  # wall clock only
+    submitted_s: float = 0.0  # wall clock only: perf_counter() at submit
     value: Any = None
     wall_s: float = 0.0
     _error: BaseException | None = field(default=None, repr=False)
@@ -109,14 +113,38 @@ class ThreadClock:
     Args:
         control_hz: Control rate.
         pace: Sleep in ``next_tick`` to hold the rate (False when the caller's loop paces).
+        timeout_s: An inference still running after this long is reported by :meth:`failure` (a hung
+            worker: CUDA deadlock, a stuck driver); None = no timeout.
+
+    The worker answers ``Exception`` through the job (the runtime rejects that chunk and goes on);
+    anything else raised inside it (``SystemExit``, ``KeyboardInterrupt``) ends the thread, and
+    :meth:`failure` then reports the worker dead on the next tick.
     """
 
-    def __init__(self, control_hz: float = 30.0, pace: bool = True):
-        self.control_hz, self.pace = control_hz, pace
+    def __init__(self, control_hz: float = 30.0, pace: bool = True, timeout_s: float | None = None):
+        if timeout_s is not None and not timeout_s > 0:
+            raise ValueError(f"timeout_s = {timeout_s}: expected > 0 s or None")
+        self.control_hz, self.pace, self.timeout_s = control_hz, pace, timeout_s
         self.tick = -1
         self.overruns = 0
         self._t0: float | None = None
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="eventvla-inference")
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._serve, name="eventvla-inference", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            future, fn = item
+            start = time.perf_counter()
+            try:
+                value = fn()
+            except Exception as err:  # the chunk is rejected; the worker lives on
+                future.set_exception(err)
+                continue
+            future.set_result((value, time.perf_counter() - start))
 
     def next_tick(self) -> int:
         now = time.perf_counter()
@@ -136,24 +164,36 @@ class ThreadClock:
         return 0.0 if self._t0 is None else time.perf_counter() - self._t0
 
     def submit(self, fn: Callable[[], Any], delay_steps: int) -> Job:
-        def timed() -> tuple[Any, float]:
-            start = time.perf_counter()
-            value = fn()
-            return value, time.perf_counter() - start
-
-        return Job(start_tick=self.tick, future=self._worker.submit(timed))
+        if not self._thread.is_alive():
+            raise RuntimeError("the inference worker thread is not running")
+        job = Job(start_tick=self.tick, future=Future(), submitted_s=time.perf_counter())
+        self._queue.put((job.future, fn))
+        return job
 
     def ready(self, job: Job) -> bool:
         return job.future.done()
 
+    def failure(self, job: Job) -> str | None:
+        """Why ``job`` can never deliver (its worker died, or it runs past ``timeout_s``), else None."""
+        if job.future.done():
+            return None
+        if not self._thread.is_alive():
+            return "the inference worker thread died"
+        running = time.perf_counter() - job.submitted_s
+        if self.timeout_s is not None and running > self.timeout_s:
+            return f"inference still running after {running:.2f} s (timeout_s={self.timeout_s})"
+        return None
+
     def close(self) -> None:
-        self._worker.shutdown(wait=True, cancel_futures=True)
+        self._queue.put(None)
+        self._thread.join(timeout=1.0 if self.timeout_s is None else self.timeout_s)
 
 
-def make_clock(kind: str, control_hz: float = 30.0, pace: bool = True) -> SimClock | ThreadClock:
-    """``sim`` or ``wall``."""
+def make_clock(kind: str, control_hz: float = 30.0, pace: bool = True,
+               timeout_s: float | None = None) -> SimClock | ThreadClock:
+    """``sim`` or ``wall`` (``timeout_s``: the wall clock's inference timeout)."""
     if kind == "sim":
         return SimClock(control_hz)
     if kind == "wall":
-        return ThreadClock(control_hz, pace=pace)
+        return ThreadClock(control_hz, pace=pace, timeout_s=timeout_s)
     raise ValueError(f"unknown clock {kind!r}; expected 'sim' or 'wall'")

@@ -23,7 +23,16 @@ engine) gets the same response:
   scheduler asks again at its next decision; after ``max_failures`` rejections in a row the runtime
   stops (:class:`RuntimeStopped`, ``summary()["stopped"]``) and the robot is left holding;
 * an estimator that raised or returned a non-finite score: nothing is scored on that tick (counted
-  in ``estimator_failures``), so the gap schedule goes on and a broken estimator never fires events.
+  in ``estimator_failures``), so the gap schedule goes on and a broken estimator never fires events;
+* an observation whose camera frames are older than ``max_frame_age_s`` (its ``image_age_s``, as the
+  robot driver or the sim's camera-stall fault reports it): nothing is scored on it and no inference
+  starts from it (both counted in ``stale_frames``); the scheduler asks again on the next tick;
+* a wall-clock inference worker that died, or an inference running past the clock's ``timeout_s``
+  (``ThreadClock``): detected on the next tick; the chunk is rejected and the runtime stops at once
+  (nothing can run on a dead or hung worker).
+
+With the scheduler's ``adaptive_margin``, every accepted chunk's measured delay feeds its estimate of
+d (``ChunkScheduler.observe_delay``); the estimate starts from the planned d in every episode.
 
 The caller supplies the policy (``policy_fn(request) -> ChunkResult``), the estimator (an object with
 ``encode(obs)`` and ``score(anchor, obs)``, e.g. ``eventvla.runtime.api.BundleEstimator``) and, for
@@ -122,16 +131,24 @@ class Runtime:
             the robot is executing. Default: the observation's ``setpoint`` (attribute or dict key);
             an observation without one is an error (a real robot must be told what to hold).
         max_failures: Rejected inferences in a row after which the runtime stops (:class:`RuntimeStopped`).
+        max_frame_age_s: Oldest camera frames scored or sent to the policy (None: no bound).
+        frame_age_fn: The age (s) of an observation's camera frames, or None when unknown; default
+            its ``image_age_s`` (attribute or dict key).
     """
 
     def __init__(self, scheduler: ChunkScheduler, policy_fn: PolicyFn, estimator: Estimator | None = None,
                  clock: Clock | None = None, hold_fn: Callable[[Any], np.ndarray] | None = None,
-                 max_failures: int = 3):
+                 max_failures: int = 3, max_frame_age_s: float | None = None,
+                 frame_age_fn: Callable[[Any], float | None] | None = None):
         if scheduler.uses_estimator and estimator is None:
             raise ValueError(f"scheduler {scheduler.name!r} needs an estimator")
         if max_failures < 1:
             raise ValueError(f"max_failures = {max_failures}: expected >= 1")
+        if max_frame_age_s is not None and not max_frame_age_s > 0:
+            raise ValueError(f"max_frame_age_s = {max_frame_age_s}: expected > 0 s or None")
         self.max_failures = int(max_failures)
+        self.max_frame_age_s = max_frame_age_s
+        self.frame_age_fn = frame_age_fn or frame_age_of
         self.scheduler, self.policy_fn, self.estimator = scheduler, policy_fn, estimator
         self.clock = clock if clock is not None else SimClock()
         self.hold_fn = hold_fn or setpoint_of
@@ -140,6 +157,7 @@ class Runtime:
     def reset(self) -> None:
         """Starts a new episode (clears the buffer, the anchor and the accounting)."""
         self.scheduler.reset()
+        self.scheduler.forget_delays()
         self.buffer = ActionBuffer()
         self.accounting = Accounting()
         self._job: tuple[Job, ChunkRecord, Any] | None = None
@@ -169,12 +187,37 @@ class Runtime:
         """Tick order 1: advances the clock and joins an available chunk; sets :attr:`score_due`."""
         tick = self.clock.next_tick()
         row = TickRecord(tick=tick, chunk_id=None, held=False)
-        if self._job is not None and self.clock.ready(self._job[0]):
-            row.arrived = self._arrive(tick)
+        if self._job is not None:
+            self._check_worker(tick)
+            if self.clock.ready(self._job[0]):
+                row.arrived = self._arrive(tick)
         sched = self.scheduler
         self.score_due = bool(sched.uses_estimator and self._job is None and self._arrival_tick is not None
                               and (tick - self._arrival_tick) % sched.estimator_every == 0)
+        if self.score_due and self._stale(observation, tick, "score"):
+            self.score_due = False
         return row
+
+    def _stale(self, observation: Any, tick: int, refused: str) -> bool:
+        """Whether the observation's frames are past ``max_frame_age_s`` (then counted as refused)."""
+        if self.max_frame_age_s is None:
+            return False
+        age = self.frame_age_fn(observation)
+        if age is None or age <= self.max_frame_age_s:
+            return False
+        self.accounting.stale_frame(tick, float(age), refused)
+        return True
+
+    def _check_worker(self, tick: int) -> None:
+        """Stops at once when the clock says the running inference can never deliver (dead or hung worker)."""
+        failure = getattr(self.clock, "failure", None)
+        problem = failure(self._job[0]) if failure is not None else None
+        if problem:
+            _job, rec, _obs = self._job
+            self._job = None
+            self.accounting.reject(rec, tick, problem)
+            self.accounting.stopped = f"tick {tick}: {problem}"
+            raise RuntimeStopped(self.accounting.stopped)
 
     @property
     def anchor(self) -> Any:
@@ -200,7 +243,7 @@ class Runtime:
             since = None if self._arrival_tick is None else tick - self._arrival_tick
             cause = sched.start_cause(steps_since_arrival=since, buffer_len=len(self.buffer),
                                       have_chunk=self._arrival_tick is not None)
-            if cause is not None:
+            if cause is not None and not self._stale(observation, tick, "inference"):
                 self._start(cause, tick, since, observation)
                 row.started = cause
 
@@ -217,13 +260,20 @@ class Runtime:
     def _start(self, cause: str, tick: int, since: int | None, observation: Any) -> None:
         sched = self.scheduler
         rec = self.accounting.start(cause, tick, since, sched.delay_steps)
+        if getattr(sched, "adaptive_margin", False):
+            rec.delay_estimate = sched.delay_estimate
         request = InferenceRequest(observation=observation, tick=tick, chunk_id=rec.chunk_id)
         if sched.guided:
             request.inference_delay = sched.delay_steps
             request.prev_chunk_left_over = self.buffer.actions.copy() if len(self.buffer) else None
             request.execution_horizon = sched.execution_horizon
         sched.reset()  # a new anchor: the consecutive count starts again
-        job = self.clock.submit(lambda: self.policy_fn(request), sched.delay_steps)
+        try:
+            job = self.clock.submit(lambda: self.policy_fn(request), sched.delay_steps)
+        except RuntimeError as err:  # a wall clock whose worker is gone: nothing can run any more
+            self.accounting.reject(rec, tick, str(err))
+            self.accounting.stopped = f"tick {tick}: {err}"
+            raise RuntimeStopped(self.accounting.stopped) from err
         self._job = (job, rec, observation)
 
     def _checked(self, job: Job) -> tuple[np.ndarray, Any]:
@@ -253,6 +303,7 @@ class Runtime:
             return None
         self._failures, self._action_dim = 0, actions.shape[1]
         elapsed = tick - rec.start_tick
+        self.scheduler.observe_delay(elapsed)
         overlap = merge_chunk(self.buffer, actions, self.scheduler.merge_rule, beta=self.scheduler.beta,
                               elapsed_steps=elapsed)
         dropped = elapsed if self.scheduler.merge_rule == "drop_elapsed" else 0
@@ -267,6 +318,15 @@ class Runtime:
 
     def close(self) -> None:
         self.clock.close()
+
+
+def frame_age_of(observation: Any) -> float | None:
+    """How old the observation's camera frames are (s): its ``image_age_s`` (attribute or dict key), or
+    None when it does not say."""
+    age = getattr(observation, "image_age_s", None)
+    if age is None and isinstance(observation, dict):
+        age = observation.get("image_age_s")
+    return None if age is None else float(age)
 
 
 def setpoint_of(observation: Any) -> np.ndarray:

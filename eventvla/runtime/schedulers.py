@@ -17,6 +17,9 @@ Timing rules (``../shared/notes/method.md``, "Scheduling"; control steps of dt =
   ``inference_delay`` and the model-space leftover (lerobot's RTC guides the new chunk's first d
   actions toward it), then ``drop_elapsed``.
 
+With ``adaptive_margin`` (off by default) any of them plans its gap with d_est, a high percentile of
+the delays it measured, instead of d: the gap never exceeds the stall-free budget under d_est.
+
 Usage:
     sched = build_scheduler(SchedulerConfig(name="event"), threshold=0.02)
     cause = sched.start_cause(steps_since_arrival=12, buffer_len=38, have_chunk=True)
@@ -27,6 +30,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
 
 from eventvla.runtime.blending import MergeRule
 from eventvla.runtime.trigger import EventTrigger
@@ -52,6 +57,12 @@ class SchedulerConfig:
         consecutive: Evaluations in a row above the threshold that declare an event.
         execution_horizon: RTC's execution horizon s (passed to lerobot's RTC); None = g + d, the
             actions executed from one request to the next.
+        adaptive_margin: Estimate d online, as the ``margin_percentile`` of the last ``margin_window``
+            measured delays (ticks from a request to its chunk), and never plan a gap that would starve
+            under it: the gap becomes min(g, the stall-free budget under d_est), e.g. H - d_est for
+            the event scheduler. Off by default, as in the paper (the gap is planned with d).
+        margin_window: Measured delays the estimate is taken over.
+        margin_percentile: Their percentile that is d_est (rounded up to whole ticks).
     """
 
     name: str = "event"
@@ -63,6 +74,9 @@ class SchedulerConfig:
     estimator_hz: float = 15.0
     consecutive: int = 2
     execution_horizon: int | None = None
+    adaptive_margin: bool = False
+    margin_window: int = 20
+    margin_percentile: float = 95.0
 
     @property
     def estimator_every(self) -> int:
@@ -113,11 +127,13 @@ class ChunkScheduler:
         estimator_every: Control steps between estimator evaluations.
         guided: Whether the policy gets RTC's ``inference_delay`` and leftover.
         execution_horizon: RTC's s (guided only).
+        adaptive_margin, margin_window, margin_percentile: see :class:`SchedulerConfig`.
     """
 
     def __init__(self, name: str, horizon: int, delay_steps: int, gap_steps: int, merge_rule: MergeRule,
                  beta: float = 1.2, threshold: float | None = None, consecutive: int = 2,
-                 estimator_every: int = 2, guided: bool = False, execution_horizon: int | None = None):
+                 estimator_every: int = 2, guided: bool = False, execution_horizon: int | None = None,
+                 adaptive_margin: bool = False, margin_window: int = 20, margin_percentile: float = 95.0):
         if horizon < 1 or delay_steps < 0 or gap_steps < 0:
             raise ValueError(f"{name}: need horizon >= 1, delay_steps >= 0, gap_steps >= 0 "
                              f"(got H={horizon}, d={delay_steps}, g={gap_steps})")
@@ -127,20 +143,52 @@ class ChunkScheduler:
             raise ValueError(f"{name}: gap_steps={gap_steps} exceeds the chunk (horizon={horizon})")
         if estimator_every < 1 or consecutive < 1:
             raise ValueError(f"{name}: estimator_every and consecutive must be >= 1")
+        if margin_window < 1 or not 0 < margin_percentile <= 100:
+            raise ValueError(f"{name}: margin_window={margin_window} (>= 1), margin_percentile={margin_percentile} "
+                             "(0..100]")
         self.name, self.horizon, self.delay_steps, self.gap_steps = name, horizon, delay_steps, gap_steps
         self.merge_rule: MergeRule = merge_rule
         self.beta, self.threshold, self.consecutive = beta, threshold, consecutive
         self.uses_estimator = threshold is not None
         self.estimator_every = estimator_every
         self.guided, self.execution_horizon = guided, execution_horizon
+        self.adaptive_margin, self.margin_window, self.margin_percentile = adaptive_margin, margin_window, margin_percentile
         self._trigger = None
+        self.forget_delays()
         self.reset()
+
+    def _budget(self, delay: int) -> int:
+        """The longest gap whose next chunk arrives before the buffer runs out, at this delay."""
+        return self.horizon - delay if self.merge_rule == "blend" else self.horizon - 2 * delay
 
     @property
     def stall_free(self) -> bool:
         """Whether the next chunk always arrives before the buffer runs out (planned delay)."""
-        budget = self.horizon - self.delay_steps if self.merge_rule == "blend" else self.horizon - 2 * self.delay_steps
-        return self.gap_steps <= budget
+        return self.gap_steps <= self._budget(self.delay_steps)
+
+    def observe_delay(self, ticks: int) -> None:
+        """Feeds one measured delay (request to chunk, in ticks); only the adaptive margin uses them."""
+        if self.adaptive_margin:
+            self._delays.append(int(ticks))
+            del self._delays[:-self.margin_window]
+
+    def forget_delays(self) -> None:
+        """Drops the measured delays (a new episode plans with d again)."""
+        self._delays: list[int] = []
+
+    @property
+    def delay_estimate(self) -> int:
+        """d_est: the measured delays' percentile (adaptive margin), else the planned d."""
+        if not self.adaptive_margin or not self._delays:
+            return self.delay_steps
+        return int(np.ceil(np.percentile(self._delays, self.margin_percentile) - 1e-9))
+
+    @property
+    def planned_gap(self) -> int:
+        """The gap the next inference waits for: g, or with the adaptive margin min(g, budget at d_est)."""
+        if not self.adaptive_margin:
+            return self.gap_steps
+        return max(0, min(self.gap_steps, self._budget(self.delay_estimate)))
 
     def reset(self) -> None:
         if self.uses_estimator:
@@ -160,13 +208,15 @@ class ChunkScheduler:
             return "initial"
         if self._event:
             return "event"
-        if steps_since_arrival is not None and steps_since_arrival >= self.gap_steps:
+        if steps_since_arrival is not None and steps_since_arrival >= self.planned_gap:
             return "gap"
         return None
 
     def __repr__(self) -> str:
+        margin = (f", adaptive margin P{self.margin_percentile:g} of {self.margin_window}"
+                  if self.adaptive_margin else "")
         return (f"ChunkScheduler({self.name!r}, H={self.horizon}, d={self.delay_steps}, g={self.gap_steps}, "
-                f"merge={self.merge_rule}, threshold={self.threshold})")
+                f"merge={self.merge_rule}, threshold={self.threshold}{margin})")
 
 
 _DEFAULT_GAP = {"fixed_gap": 25, "dynamicvla": 0}
@@ -183,7 +233,8 @@ def build_scheduler(cfg: SchedulerConfig, threshold: float | None = None) -> Chu
         ValueError: Unknown name, missing threshold for ``event``, or inconsistent parameters.
     """
     h, d = cfg.horizon, cfg.delay_steps
-    common = dict(horizon=h, delay_steps=d, beta=cfg.beta)
+    common = dict(horizon=h, delay_steps=d, beta=cfg.beta, adaptive_margin=cfg.adaptive_margin,
+                  margin_window=cfg.margin_window, margin_percentile=cfg.margin_percentile)
     if cfg.name == "event":
         if threshold is None:
             raise ValueError("scheduler 'event' needs the task's event threshold (thresholds.json)")

@@ -21,6 +21,7 @@ Usage:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import time
 from collections.abc import Iterator
@@ -30,7 +31,7 @@ from typing import Any
 
 from eventvla.errors import UsageError
 from eventvla.io import rounded
-from eventvla.sim.methods import METHODS, SETTINGS, STAGES, check_names, method_label
+from eventvla.sim.methods import DEFAULT_METHODS, SETTINGS, STAGES, check_names, method_label
 from eventvla.sim.trials import (
     RESULTS_FORMAT,
     TrialJob,
@@ -42,6 +43,24 @@ from eventvla.sim.trials import (
 from eventvla.stats import format_rate
 
 STAGE_LABELS = {"pick": "Pick", "avoid": "Avoid", "place": "Place", "full": "Full"}
+
+
+@dataclass(frozen=True)
+class RobustnessSettings:
+    """The robustness table: methods under other simulated latency models (``eventvla.runtime.latency``).
+
+    Attributes:
+        latencies: Latency kinds to run (each with the ``latency.*`` parameters of the benchmark, e.g.
+            ``latency.sigma``); empty = no robustness table.
+        methods: Methods of the table (``event_adaptive`` plans its gap with the measured delays).
+        settings: Settings of the table.
+        trials: Trials per (latency, method, setting), seeds ``seed`` up as in the main cells.
+    """
+
+    latencies: list[str] = field(default_factory=list)
+    methods: list[str] = field(default_factory=lambda: ["event", "event_adaptive", "gap45", "gap25", "rtc"])
+    settings: list[str] = field(default_factory=lambda: ["dynamic_obstacle", "moving_target"])
+    trials: int = 20
 
 
 @dataclass(frozen=True)
@@ -58,15 +77,19 @@ class BenchmarkConfig(TrialSettings):
         horizon_trial: Trial of the execution-horizon plot; -1 (default) = the first trial in which
             the event method (else any method) saw a perturbation and triggered on it, so the plot
             shows what the method does about one.
+        robustness: The robustness table (off unless ``robustness.latencies`` names latency kinds):
+            ``robustness/<kind>/trials/<method>/<setting>/trial_*.json``, ``robustness.csv|md`` and
+            ``results.json["robustness"]``.
     """
 
     output_dir: str = "${run_dir}/benchmark"
-    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    methods: list[str] = field(default_factory=lambda: list(DEFAULT_METHODS))
     settings: list[str] = field(default_factory=lambda: list(SETTINGS))
     trials: int = 20
     workers: int = 2
     horizon_setting: str = "dynamic_obstacle"
     horizon_trial: int = -1
+    robustness: RobustnessSettings = field(default_factory=RobustnessSettings)
 
 
 # ----------------------------------------------------------------------------- tables
@@ -193,6 +216,54 @@ def _telling_trial(by_cell: dict[tuple[str, str], list[dict]], cfg: BenchmarkCon
     return 0
 
 
+def robustness_cells(cfg: BenchmarkConfig, out: Path) -> dict[str, dict[str, dict[str, dict]]]:
+    """Runs (resumably) and summarises the robustness trials: ``{latency: {method: {setting: cell}}}``.
+
+    A cell is :func:`success_summary`'s (``stopped`` counts the trials whose runtime stopped safely) plus
+    ``worst_jump``, the largest jump between consecutive commands in any of its trials."""
+    rb = cfg.robustness
+    out_cells: dict[str, dict[str, dict[str, dict]]] = {}
+    for kind in rb.latencies:
+        sub = dataclasses.replace(cfg, latency=dataclasses.replace(cfg.latency, kind=kind))
+        jobs = [TrialJob(m, s, t) for s in rb.settings for m in rb.methods for t in range(rb.trials)]
+        records = run_jobs(sub, out / "robustness" / kind, jobs, workers=cfg.workers)
+        by_cell: dict[tuple[str, str], list[dict]] = {}
+        for rec in records:
+            by_cell.setdefault((rec["method"], rec["setting"]), []).append(rec)
+        out_cells[kind] = {}
+        for m in rb.methods:
+            out_cells[kind][m] = {}
+            for s in rb.settings:
+                recs = by_cell[(m, s)]
+                jumps = [r["smoothness"]["max_jump"] for r in recs if r["smoothness"]["max_jump"] is not None]
+                out_cells[kind][m][s] = {**success_summary(recs), "worst_jump": max(jumps) if jumps else None}
+    return rounded(out_cells)
+
+
+def robustness_table(cells: dict[str, dict[str, dict[str, dict]]], chunk_source: str = "policy") -> tuple[str, str]:
+    """(CSV, Markdown): one row per (method, latency); per setting the full-task success with its
+    interval, then the mean starved ticks and deadline misses per trial and the largest command jump."""
+    settings = list(next(iter(next(iter(cells.values())).values())))
+    header = ["Method", "Latency"]
+    for s in settings:
+        header += [f"{s} full (%)", f"{s} starved ticks", f"{s} deadline misses", f"{s} largest jump (m)"]
+    rows = []
+    methods = list(next(iter(cells.values())))
+    for m in methods:
+        for kind, by_method in cells.items():
+            row = [method_label(m, chunk_source), kind]
+            for s in settings:
+                c = by_method[m][s]
+                row += [_pct(c, "full"), _fmt(c.get("starved_ticks")), _fmt(c.get("deadline_misses")),
+                        _fmt(c.get("worst_jump"), 4)]
+            rows.append(row)
+    return _table(header, rows)
+
+
+def _fmt(value: float | None, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
 def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     """``eventvla benchmark``: runs the missing trials and writes tables, figures and ``results.json``.
 
@@ -208,6 +279,15 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     from eventvla.sim import figures
 
     check_names(cfg.methods, cfg.settings, cfg.chunk_source)
+    if cfg.robustness.latencies:
+        from eventvla.runtime.latency import LATENCY_KINDS
+
+        check_names(cfg.robustness.methods, cfg.robustness.settings, cfg.chunk_source)
+        bad = [k for k in cfg.robustness.latencies if k not in LATENCY_KINDS]
+        if bad or cfg.robustness.trials < 1 or not cfg.robustness.methods or not cfg.robustness.settings:
+            raise UsageError(f"config key 'robustness': latencies {list(cfg.robustness.latencies)} (each one of "
+                             f"{list(LATENCY_KINDS)}), trials {cfg.robustness.trials} (>= 1), methods and settings "
+                             "(>= 1 each) expected")
     if cfg.trials < 1 or not cfg.methods or not cfg.settings:
         raise UsageError(f"config keys 'trials' ({cfg.trials}), 'methods', 'settings': need >= 1 of each")
     if cfg.horizon_setting not in SETTINGS:
@@ -228,7 +308,12 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
                        "trials": cfg.trials, "seed": cfg.seed, "time_limit_s": cfg.time_limit_s,
                        "delay_steps": cfg.delay_steps, "fingerprint": fingerprint(cfg), "cells": cells,
                        "smoothness": {m: _pooled(cells[m]) for m in cfg.methods}})
-    for name, (csv_text, md_text) in tables(cells, list(cfg.methods), cfg.chunk_source).items():
+    written = tables(cells, list(cfg.methods), cfg.chunk_source)
+    if cfg.robustness.latencies:
+        results["robustness"] = {"trials": cfg.robustness.trials, "latency": rounded(dataclasses.asdict(cfg.latency)),
+                                 "cells": robustness_cells(cfg, out)}
+        written["robustness"] = robustness_table(results["robustness"]["cells"], cfg.chunk_source)
+    for name, (csv_text, md_text) in written.items():
         atomic_write_text(out / f"{name}.csv", csv_text)
         atomic_write_text(out / f"{name}.md", md_text)
     atomic_write_json(out / "results.json", results)

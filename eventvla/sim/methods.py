@@ -34,6 +34,9 @@ _METHOD_PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
     # the event scheduler on the training-free trigger: the distance of the policy's own vision
     # features from the anchor's, with its own per-task P90 and cameras (eventvla.events.featdist)
     "event_featdist": ("event", {}),
+    # the event scheduler planning its gap with the measured delays' P95 instead of d (issue 29's
+    # adaptive margin; the robustness table compares it under jittered and spiking latency)
+    "event_adaptive": ("event", {"adaptive_margin": True}),
     # the event scheduler triggered by the world's own perturbation messages (an upper bound of the
     # learned estimator; eventvla.sim.expert.PerturbationOracle)
     "event_oracle": ("event", {}),
@@ -41,10 +44,11 @@ _METHOD_PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
 #: Methods whose estimator is the world's perturbation oracle instead of the bundle's decoder.
 ORACLE_METHODS: tuple[str, ...] = ("event_oracle",)
 #: The bundle trigger of each event method but the oracle (``Controller(trigger=...)``).
-METHOD_TRIGGERS: dict[str, str] = {"event": "decoder", "event_featdist": "featdist"}
+METHOD_TRIGGERS: dict[str, str] = {"event": "decoder", "event_featdist": "featdist", "event_adaptive": "decoder"}
 METHOD_LABELS = {"sync": "Synchronous", "dynamicvla": "DynamicVLA", "rtc": "RTC", "gap0": "Fixed g=0",
                  "gap5": "Fixed g=5", "gap25": "Fixed g=25", "gap45": "Fixed g=45", "event": "Ours (event)",
-                 "event_featdist": "Event, feature distance", "event_oracle": "Event oracle"}
+                 "event_featdist": "Event, feature distance", "event_adaptive": "Event, adaptive margin",
+                 "event_oracle": "Event oracle"}
 #: Where a chunk comes from: the fine-tuned policy, or the scripted teleoperator (eventvla.sim.expert).
 CHUNK_SOURCES: tuple[str, ...] = ("policy", "expert")
 #: The paper's three evaluation settings, and Task 2 without the plate moving: (task, condition).
@@ -86,6 +90,9 @@ def method_preset(method: str) -> dict[str, Any]:
 
 #: The methods, in the paper's table order (their scheduler fields: :func:`method_preset`).
 METHODS: tuple[str, ...] = tuple(_METHOD_PRESETS)
+#: What ``eventvla benchmark`` compares by default: every method but ``event_adaptive``, which under the
+#: default fixed latency schedules exactly as ``event`` (it runs in the robustness table).
+DEFAULT_METHODS: tuple[str, ...] = tuple(m for m in METHODS if m != "event_adaptive")
 
 
 def method_label(method: str, chunk_source: str = "policy") -> str:

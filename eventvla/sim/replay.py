@@ -54,7 +54,8 @@ def replay(cfg: ReplayConfig) -> dict[str, Any]:
     records = run_jobs(cfg, out, jobs, workers=1)
     per_trial = [{"trial": r["trial"], "seed": r["seed"], "stages": r["stages"], "steps": r["steps"],
                   "inferences": r["accounting"]["inferences"], "events": r["accounting"]["causes"].get("event", 0),
-                  "perturbations": len(r["perturbations"])} for r in records]
+                  "perturbations": len(r["perturbations"]), "stopped": r["accounting"].get("stopped")}
+                 for r in records]
     summary = {"method": cfg.method, "setting": cfg.setting, **success_summary(records), "per_trial": per_trial}
     write_summary(cfg, out, summary)
     return summary

@@ -306,6 +306,7 @@ def success_summary(records: list[dict]) -> dict[str, Any]:
     out["starved_ticks"] = mean([a["starved_ticks"] for a in acc])
     out["deadline_misses"] = mean([a["deadline_misses"] for a in acc])
     out["executed_per_chunk"] = mean([a["executed_per_chunk"]["mean"] for a in acc])
+    out["stopped"] = sum(bool(a.get("stopped")) for a in acc)  # runtimes that stopped safely
     for key in ("mean_jerk", "max_jerk", "mean_jump", "max_jump"):
         out[key] = mean([r["smoothness"][key] for r in records])
     out["detection"] = detection_summary(records)

@@ -131,3 +131,91 @@ def test_a_failing_estimator_falls_back_to_the_gap_schedule(failure):
     assert [c["start_tick"] for c in result.records["chunks"]] == [0, 50, 100]  # the longest gap, H - d
     assert s["estimator_failures"] > 20 and s["estimator_evaluations"] == 0
     assert np.isfinite(result.actions).all()
+
+
+def test_the_adaptive_margin_plans_the_gap_with_the_measured_delay():
+    """Every chunk takes 8 ticks, d = 5 is planned and g = H - d has no margin: with the fixed d each chunk
+    after the first arrives 3 ticks after the buffer ran out; with the adaptive margin (P95 of the
+    measured delays) the gap becomes H - 8 after the first arrival and nothing starves after it."""
+    late = LatencyConfig(kind="trace", trace=[8])
+    fixed = fixed_gap(H - D, late, policy=ramp_policy())
+    adaptive = Runtime(build_scheduler(SchedulerConfig(name="fixed_gap", gap_steps=H - D, horizon=H, delay_steps=D,
+                                                       adaptive_margin=True, margin_window=5)),
+                       ramp_policy(), None, SimClock(latency=LatencyModel(late, seed=1)))
+    with world() as w:
+        plain = run_episode(w, fixed, max_steps=170)
+    with world() as w:
+        margin = run_episode(w, adaptive, max_steps=170)
+    assert plain.summary["deadline_misses"] == margin.summary["deadline_misses"] == 4  # 8 > 5 every time
+    assert plain.summary["starved_ticks"] == 3 * 3 and margin.summary["starved_ticks"] == 0
+    chunks = margin.records["chunks"]
+    assert chunks[0]["delay_estimate"] == D and [c["delay_estimate"] for c in chunks[1:]] == [8, 8, 8]
+    assert [c["gap_steps"] for c in chunks[1:]] == [H - 8] * 3
+    assert "adaptive margin P95 of 5" in repr(adaptive.scheduler)
+    # a new episode plans with d again
+    adaptive.reset()
+    assert adaptive.scheduler.delay_estimate == D and adaptive.scheduler.planned_gap == H - D
+
+
+def test_stale_frames_are_neither_scored_nor_sent_to_the_policy():
+    """A camera stall from tick 50 to 69 (frames 0.5 s old, bound 0.1 s): the estimator scores nothing on
+    those ticks, and the inference due at tick 50 (arrival 5 + g 45) waits for the first fresh frame."""
+    scored = []
+
+    class Counting:
+        def encode(self, obs):
+            return 0.0
+
+        def score(self, anchor, obs):
+            scored.append(round(obs.t * 30))
+            return 0.0
+
+    sched = build_scheduler(SchedulerConfig(name="event", horizon=H, delay_steps=D), threshold=1.0)
+    rt = Runtime(sched, ramp_policy(), Counting(), SimClock(), max_frame_age_s=0.1)
+    with world() as w:
+        obs = w.reset()
+        for tick in range(120):
+            obs.image_age_s = 0.5 if 50 <= tick < 70 else 0.0
+            obs = w.step(rt.step(obs))
+    records = rt.accounting.to_dict()
+    assert [c["start_tick"] for c in records["chunks"]][:2] == [0, 70]
+    assert scored and not any(50 <= t < 70 for t in scored) and 70 not in scored  # 70: inference running
+    summary = records["summary"]
+    assert summary["stale_frames"]["inference"] == 20  # asked on every stale tick, refused each time
+    assert summary["stale_frames"]["score"] == 10  # every 2nd tick of the stall was due to score
+    assert all(f["age_s"] == 0.5 for f in records["stale_frames"])
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the death is the point
+def test_a_dead_or_hung_wall_clock_worker_stops_the_runtime_within_one_tick():
+    import time
+
+    from eventvla.runtime.clock import ThreadClock
+
+    def run(policy_kind: str, **clock_kw):
+        def policy(request: InferenceRequest) -> ChunkResult:
+            if request.chunk_id == 1:
+                if policy_kind == "die":
+                    raise SystemExit("worker killed")  # ends the thread, not only the job
+                time.sleep(2.0)
+            return ramp_policy()(request)
+
+        sched = build_scheduler(SchedulerConfig(name="fixed_gap", gap_steps=10, horizon=H, delay_steps=D))
+        rt = Runtime(sched, policy, None, ThreadClock(pace=False, **clock_kw))
+        with world() as w:
+            obs = w.reset()
+            ticks = []
+            with pytest.raises(RuntimeStopped) as stop:
+                for tick in range(400):
+                    ticks.append(tick)
+                    obs = w.step(rt.step(obs))
+                    time.sleep(0.01)
+        start = rt.accounting.chunks[1].start_tick
+        rt.close()
+        return stop.value, ticks[-1] - start, rt.accounting
+
+    err, ticks_after, acc = run("die")
+    assert "worker thread died" in str(err) and acc.summary()["stopped"].endswith("the inference worker thread died")
+    assert ticks_after <= 2 and acc.chunks[1].rejected  # the first tick after the death (the thread may need one)
+    err, ticks_after, acc = run("hang", timeout_s=0.2)
+    assert "still running after" in str(err) and 15 <= ticks_after <= 40  # 0.2 s of 10 ms ticks, plus stepping

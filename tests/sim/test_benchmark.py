@@ -156,3 +156,28 @@ def test_execution_horizon_plot_picks_a_trial_where_the_method_met_a_perturbatio
     assert _telling_trial(cells, cfg) == 2
     cells[("event", "dynamic_obstacle")][2] = rec(2, True, 0)
     assert _telling_trial(cells, cfg) == 1  # no event anywhere: the first perturbed trial
+
+
+def test_the_robustness_table_runs_the_methods_under_each_latency_model(run_dir, tmp_path):  # noqa: F811
+    from eventvla.runtime.latency import LatencyConfig
+    from eventvla.sim.benchmark import RobustnessSettings
+
+    out = tmp_path / "rb"
+    rb = RobustnessSettings(latencies=["fixed", "spikes"], methods=["event", "event_adaptive"],
+                            settings=["dynamic_obstacle"], trials=1)
+    results = benchmark(tiny(run_dir, out, methods=["gap5"], robustness=rb, time_limit_s=3.0,
+                             latency=LatencyConfig(spike_prob=1.0, spike_factor=2.0)))
+    cells = results["robustness"]["cells"]
+    assert sorted(cells) == ["fixed", "spikes"] and sorted(cells["spikes"]) == ["event", "event_adaptive"]
+    spiked = json.loads(trial_path(out / "robustness" / "spikes" / "trials", "event", "dynamic_obstacle", 0).read_text())
+    fixed = json.loads(trial_path(out / "robustness" / "fixed" / "trials", "event", "dynamic_obstacle", 0).read_text())
+    # every inference is a 2 x d spike: every chunk misses its deadline; the fixed model never does
+    assert set(spiked["latency"]["sampled"]) == {2 * fixed["scheduler"]["delay_steps"]}
+    assert cells["spikes"]["event"]["dynamic_obstacle"]["deadline_misses"] == spiked["accounting"]["deadline_misses"] > 0
+    assert cells["fixed"]["event"]["dynamic_obstacle"]["deadline_misses"] == 0
+    # the adaptive margin plans its gaps with d_est = 2d after the first arrival: fewer starved ticks
+    adaptive = cells["spikes"]["event_adaptive"]["dynamic_obstacle"]
+    assert adaptive["starved_ticks"] < cells["spikes"]["event"]["dynamic_obstacle"]["starved_ticks"]
+    md = (out / "robustness.md").read_text()
+    assert "| Ours (event) | spikes |" in md and "| Event, adaptive margin | fixed |" in md
+    assert cells["fixed"]["event"]["dynamic_obstacle"]["worst_jump"] is not None

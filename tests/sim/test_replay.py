@@ -4,6 +4,7 @@ real LeRobot dataset episode."""
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,6 +120,9 @@ def test_methods_map_to_the_papers_schedulers(run_dir):  # noqa: F811
     assert [got[f"gap{g}"].gap_steps for g in (0, 5, 25, 45)] == [0, 5, 25, 45]
     assert got["event"].delay_steps == 5 and got["event"].horizon == 50 and got["dynamicvla"].gap_steps == 0
     assert scheduler_for(bundle, "gap5", delay_steps=7).delay_steps == 7
+    assert got["event_adaptive"].adaptive_margin and not got["event"].adaptive_margin
+    assert {k: v for k, v in vars(got["event_adaptive"]).items() if k != "adaptive_margin"} == \
+        {k: v for k, v in vars(got["event"]).items() if k != "adaptive_margin"}
     with pytest.raises(ValueError, match="unknown method"):
         scheduler_for(bundle, "ours")
 
@@ -201,3 +205,24 @@ def test_open_loop_replay_of_a_dataset_episode(run_dir, tmp_path):  # noqa: F811
     assert high["scores"][0]["frame"] == 5 and not high["triggers"] and high["detected"] == 0
     assert low["triggers"] and low["triggers"][0]["frame"] == 7 and low["detected"] == 1
     assert all(s["score"] >= 0 for s in low["scores"])
+
+
+def test_a_policy_returning_nan_stops_the_trial_safely_with_exit_code_5(run_dir, tmp_path):  # noqa: F811
+    """A checkpoint whose action statistics are NaN (a corrupted file): every chunk is rejected, the runtime
+    stops after three in a row with the robot holding, the trial record says why, the CLI exits 5."""
+    policy = Path(shutil.copytree(run_dir / "finetune" / "final", tmp_path / "broken"))
+    stats = json.loads((policy / "stats.json").read_text())
+    key = next(k for k in stats if k.startswith("action"))
+    stats[key] = {name: (np.full(np.shape(v), np.nan).tolist() if isinstance(v, list) else v)
+                  for name, v in stats[key].items()}
+    (policy / "stats.json").write_text(json.dumps(stats))
+    out = tmp_path / "stopped"
+    res = CliRunner().invoke(app, ["replay", "--bundle", str(run_dir / "bundle"), "--policy", str(policy),
+                                   "--output", str(out), "trials=1", "time_limit_s=2", "method=gap5",
+                                   "setting=static_obstacle"])
+    assert res.exit_code == 5, res.output
+    assert "stopped safely in 1 of 1 trials" in res.output and "non-finite" in res.output
+    rec = json.loads(trial_path(out / "trials", "gap5", "static_obstacle", 0).read_text())
+    assert rec["accounting"]["stopped"].startswith("3 inferences in a row rejected")
+    assert np.isfinite(np.asarray(rec["actions"], float)).all()  # nothing unsafe was executed
+    assert json.loads((out / "summary.json").read_text())["stopped"] == 1
