@@ -22,6 +22,11 @@ tick; its own hold runs only when an engine denies dispatch, which would also st
 tick). ``stop`` writes the runtime's accounting (causes, executed
 actions per chunk, deadline misses, per-tick scores) when ``accounting_path`` is set.
 
+When the runtime stops safely (``RuntimeStopped``: repeated rejected chunks, a dead or hung inference
+worker) the engine logs the reason once, writes the accounting, and from then on holds on every tick
+(``hold`` and None) until lerobot ends the episode: the robot keeps its last command, never goes limp
+as a crash and disconnect would leave it. ``stopped`` says why.
+
 Usage:
     lerobot-rollout --strategy.type=eventvla --inference.type=event --inference.bundle=runs/sim/bundle \
         --inference.bundle_task=pick_place --policy.path=runs/sim/lerobot_policy ...
@@ -47,6 +52,7 @@ from eventvla.keys import STATE
 from eventvla.policy.adapter import handle_for_lerobot_policy
 from eventvla.runtime.api import Controller
 from eventvla.runtime.bundle import TRIGGERS
+from eventvla.runtime.loop import RuntimeStopped
 
 logger = logging.getLogger(__name__)
 
@@ -139,6 +145,7 @@ class EventInferenceEngine(InferenceEngine):
                                      hold_fn=_no_command, threshold=config.threshold, trigger=config.trigger,
                                      **config.overrides())
         self._started = False
+        self.stopped: str | None = None
         logger.info("EventInferenceEngine: %r, bundle %s", self.controller.runtime.scheduler, config.bundle)
 
     @property
@@ -164,16 +171,31 @@ class EventInferenceEngine(InferenceEngine):
         if obs_frame is None:
             return None
         task, _ = self._take_task()
+        if self.stopped is not None:
+            return self._hold_tick()
         observation = dict(obs_frame)
         observation[STATE] = np.asarray(observation[STATE], dtype=np.float32)
         observation["task"] = task
-        action = self.controller.step(observation)
+        try:
+            action = self.controller.step(observation)
+        except RuntimeStopped as err:
+            self.stopped = str(err)
+            logger.error("EventInferenceEngine: the runtime stopped safely (%s); holding the last command "
+                         "until the episode ends", err)
+            if self.config.accounting_path:
+                self.write_accounting(self.config.accounting_path)
+            return self._hold_tick()
         self._set_dispatched_task(task)
         if action.shape[0] != self.handle.action_dim or np.isnan(action).any():
             if self._hold is not None:
                 self._hold()
             return None
         return torch.from_numpy(action)
+
+    def _hold_tick(self) -> None:
+        if self._hold is not None:
+            self._hold()
+        return None
 
     def records(self) -> dict:
         """The runtime's accounting (``eventvla.runtime.accounting``), JSON-able."""
@@ -184,6 +206,6 @@ class EventInferenceEngine(InferenceEngine):
         path.parent.mkdir(parents=True, exist_ok=True)
         sched = self.controller.runtime.scheduler
         atomic_write_json(path, {"engine": ENGINE_TYPE, "scheduler": repr(sched), "threshold": sched.threshold,
-                                 "clock": self.config.clock, **self.records()})
+                                 "clock": self.config.clock, "stopped": self.stopped, **self.records()})
         logger.info("EventInferenceEngine: accounting %s", json.dumps(self.controller.summary()))
         return path

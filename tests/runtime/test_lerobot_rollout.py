@@ -153,3 +153,33 @@ def test_a_full_episode_per_engine(run_dir, lerobot_policy, tmp_path, engine):
     assert summary["inferences"] >= 360 // 50
     if engine == "event":
         assert summary["causes"]["initial"] == 1 and summary["ticks"] == 360
+
+
+def test_the_event_engine_holds_after_the_runtime_stops_safely(run_dir, lerobot_policy, tmp_path, monkeypatch):
+    """Chunks that keep coming back NaN: the runtime stops after three, and the engine holds (lerobot's
+    hold, no action) on every later tick instead of raising into lerobot's loop."""
+    import numpy as np
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+
+    import eventvla.lerobot_plugin  # noqa: F401
+    from eventvla.lerobot_plugin.engine import EventInferenceConfig, EventInferenceEngine
+    from eventvla.runtime.loop import ChunkResult
+
+    monkeypatch.setattr(sys, "argv", ["lerobot-rollout", "--inference.type=event", "--strategy.type=eventvla"])
+    config = PreTrainedConfig.from_pretrained(str(lerobot_policy))
+    config.pretrained_path = lerobot_policy
+    policy = get_policy_class(config.type).from_pretrained(str(lerobot_policy), config=config)
+    accounting = tmp_path / "accounting.json"
+    holds = []
+    engine = EventInferenceEngine(EventInferenceConfig(bundle=str(run_dir / "bundle"), bundle_task="pick_place",
+                                                       clock="sim", accounting_path=str(accounting)),
+                                  policy, INSTRUCTION, ["x", "y", "z", "gripper"], hold=lambda: holds.append(1))
+    engine.controller.runtime.policy_fn = lambda request: ChunkResult(np.full((50, 4), np.nan, np.float32))
+    frame = {**{c: torch.rand(3, 64, 64) for c in engine.handle.cameras}, "observation.state": np.zeros(4, np.float32)}
+    actions = [engine.get_action(frame) for _ in range(40)]
+    assert all(a is None for a in actions) and len(holds) == 40  # nothing executed, lerobot held every tick
+    assert engine.stopped and "3 inferences in a row rejected" in engine.stopped
+    written = json.loads(accounting.read_text())
+    assert written["stopped"] == engine.stopped and written["summary"]["rejected_chunks"] == 3
+    assert written["summary"]["ticks"] < 40  # the runtime ticked until it stopped, then the engine held alone
