@@ -7,9 +7,16 @@ motors of a non-sim robot), cameras ``front`` and ``wrist`` (uint8 HWC). When th
 done the robot ignores further actions and calls ``on_done`` (eventvla's strategy ends the run there);
 :meth:`EventvlaSim.outcome` is the episode's result (stages, times, perturbations, ticks held).
 
+With ``--robot.image_size=N`` the world renders at ``--robot.world.image_size`` and every image goes
+through the recorder's JPEG and the importer's resize to N px (``eventvla.sim.closed_loop.AsRecorded``):
+the pixels ``eventvla replay`` gives the policy with ``render_size`` (default 128), so that the same
+seed, bundle and policy give the same run through both (``tests/runtime/test_lerobot_rollout.py``).
+
 Usage:
     lerobot-rollout --robot.type=eventvla_sim --robot.world.task=pick_place \
         --robot.world.condition=dynamic --robot.world.seed=3 --robot.world.image_size=64 ...
+    # as eventvla replay sees the world (render 128 px, JPEG, resize to the policy's 64 px):
+    lerobot-rollout --robot.type=eventvla_sim --robot.world.image_size=128 --robot.image_size=64 ...
 """
 
 from __future__ import annotations
@@ -32,9 +39,16 @@ MOTORS = tuple(f"{name}.pos" for name in JOINT_NAMES)
 @dataclass(kw_only=True)
 class EventvlaSimConfig(RobotConfig):
     """One episode of the sim world: ``--robot.world.<field>`` sets ``eventvla.sim.world.WorldConfig``'s
-    fields (``task``, ``condition``, ``seed``, ``image_size`` = the policy's dataset size, ``time_limit_s``)."""
+    fields (``task``, ``condition``, ``seed``, ``image_size`` = the render size, ``time_limit_s``).
+
+    Attributes:
+        image_size: 0: the cameras deliver the rendered images; N: rendered, JPEG-encoded as the
+            recorder writes them and decoded and resized to N px as the importer reads them (the
+            policy's dataset size; what ``eventvla replay`` does with ``render_size``).
+    """
 
     world: WorldConfig = field(default_factory=WorldConfig)
+    image_size: int = 0
 
 
 class EventvlaSim(Robot):
@@ -48,6 +62,7 @@ class EventvlaSim(Robot):
         super().__init__(config)
         self.config = config
         self.world: World | None = None
+        self._env: Any = None  # the world, or the world as recorded (config.image_size)
         self._obs: Any = None
         self.on_done: Callable[[], None] | None = None
         self.ticks = 0
@@ -58,7 +73,7 @@ class EventvlaSim(Robot):
 
     @property
     def observation_features(self) -> dict:
-        size = self.config.world.image_size
+        size = self.config.image_size or self.config.world.image_size
         return {**dict.fromkeys(MOTORS, float), **{cam: (size, size, 3) for cam in CAMERAS}}
 
     @property
@@ -85,7 +100,13 @@ class EventvlaSim(Robot):
         # the recorder and the replay do (an exported MUJOCO_GL still wins).
         os.environ.setdefault("MUJOCO_GL", "egl")
         self.world = World(self.config.world)
-        self._obs = self.world.reset()
+        if self.config.image_size:
+            from eventvla.sim.closed_loop import AsRecorded
+
+            self._env: Any = AsRecorded(self.world, self.config.image_size)
+        else:
+            self._env = self.world
+        self._obs = self._env.reset()
 
     def get_observation(self) -> dict:
         obs = self._obs
@@ -108,7 +129,7 @@ class EventvlaSim(Robot):
     def _step(self, target: np.ndarray, held: bool) -> None:
         if self.world is None or self.world.done:
             return
-        self._obs = self.world.step(target)
+        self._obs = self._env.step(target)
         if not held and self.first_action_tick is None:
             self.first_action_tick = self.ticks
         self.held_ticks += int(held)
@@ -131,7 +152,8 @@ class EventvlaSim(Robot):
                 "obstacle_contact": bool(w.obstacle_contact), "done": bool(w.done), "sim_time_s": float(w.t),
                 "ticks": self.ticks, "held_ticks": self.held_ticks, "starved_ticks": self.starved_ticks,
                 "initial_wait_ticks": self.held_ticks - self.starved_ticks,
-                "perturbations": [p.to_json() for p in w.perturbations]}
+                "perturbations": [p.to_json() for p in w.perturbations],
+                "actions": [[float(x) for x in a] for a in self.actions]}  # every tick's command, held ones too
 
     def disconnect(self) -> None:
         if self.world is not None:

@@ -45,10 +45,10 @@ def _rollout_command() -> list[str]:
 
 
 def rollout(out: Path, policy: Path, engine_args: list[str], seed: int = 0, time_limit_s: float = 2.0,
-            condition: str = "dynamic", timeout: float = 300) -> dict:
+            condition: str = "dynamic", timeout: float = 300, image_args: tuple[str, ...] = ("--robot.world.image_size=64",)) -> dict:
     args = [*_rollout_command(), "--strategy.type=eventvla", f"--strategy.output_dir={out}",
             f"--policy.path={policy}", "--device=cpu", "--robot.type=eventvla_sim", "--robot.world.task=pick_place",
-            f"--robot.world.condition={condition}", f"--robot.world.seed={seed}", "--robot.world.image_size=64",
+            f"--robot.world.condition={condition}", f"--robot.world.seed={seed}", *image_args,
             f"--robot.world.time_limit_s={time_limit_s}",
             f"--task={INSTRUCTION}", "--fps=30", "--play_sounds=false", "--status_interval_s=0", *engine_args]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "OMP_NUM_THREADS": "2",
@@ -183,3 +183,26 @@ def test_the_event_engine_holds_after_the_runtime_stops_safely(run_dir, lerobot_
     written = json.loads(accounting.read_text())
     assert written["stopped"] == engine.stopped and written["summary"]["rejected_chunks"] == 3
     assert written["summary"]["ticks"] < 40  # the runtime ticked until it stopped, then the engine held alone
+
+
+def test_the_rollout_and_the_replay_give_the_same_run(run_dir, lerobot_policy, tmp_path):
+    """One seed, bundle and policy through ``lerobot-rollout --inference.clock=sim`` (the robot rendering
+    at 128 px and delivering the images as recorded at 64 px, the engine seeded like the trial) and
+    through ``eventvla replay``'s runner: the same chunk starts and causes, the same commands."""
+    import numpy as np
+
+    from eventvla.sim.closed_loop import Replayer
+
+    seed = 1002
+    record = rollout(tmp_path / "same", lerobot_policy, [*event_args(run_dir), f"--inference.seed={seed}"],
+                     seed=seed, time_limit_s=4.0, condition="static",
+                     image_args=("--robot.world.image_size=128", "--robot.image_size=64"))
+    trial = Replayer(run_dir / "bundle", run_dir / "finetune" / "final", render_size=128).run_trials(
+        "event", "static_obstacle", [0], seed=seed, time_limit_s=4.0)[0]
+    chunks = record["accounting"]["chunks"]
+    assert len(chunks) >= 3 and [(c["start_tick"], c["cause"]) for c in chunks] == \
+        [(c["start_tick"], c["cause"]) for c in trial["chunks"]]
+    ours, theirs = np.asarray(record["outcome"]["actions"]), np.asarray(trial["actions"])
+    assert ours.shape == theirs.shape == (120, 4)
+    np.testing.assert_allclose(ours, theirs, atol=1e-5)
+    assert record["outcome"]["stages"] == trial["stages"]
