@@ -324,6 +324,13 @@ def export_bundle(cfg: ExportConfig) -> Path:
     if tuple(policy.feature_shape) != (dcfg.n_cams, dcfg.tokens, dcfg.width):
         raise BundleError(f"{decoder_dir}: decoder expects features {(dcfg.n_cams, dcfg.tokens, dcfg.width)} "
                           f"but the policy {policy_dir} gives {tuple(policy.feature_shape)}")
+    if policy.adapters:  # one bundle encoder for every task: no task's adapter may change the vision features
+        vision = [n for n, _ in policy.policy.named_parameters()
+                  if "lora_" in n and ("vision_tower" in n or "multi_modal_projector" in n)]
+        if vision:
+            raise BundleError(f"{policy_dir}: its per-task LoRA adapters touch the vision encoder ({vision[0]}, ...): "
+                              "the bundle holds one encoder for every task; fine-tune with lora.target_modules "
+                              "outside the vision tower and projector")
     shapes = {tuple(policy.config.input_features[c].shape) for c in policy.cameras}
     if len(shapes) != 1:
         raise BundleError(f"{policy_dir}: cameras {policy.cameras} have different image shapes {shapes}; "
@@ -338,7 +345,8 @@ def export_bundle(cfg: ExportConfig) -> Path:
         "scheduler_presets": scheduler_presets(),  # read by Bundle.scheduler_config
         "policy": {"variant": policy.variant, "chunk_size": policy.chunk_size, "action_dim": policy.action_dim,
                    "max_action_dim": policy.max_action_dim, "checkpoint": str(policy_dir.resolve()),
-                   "checkpoint_sha256": sha256_tree(policy_dir)},
+                   "checkpoint_sha256": sha256_tree(policy_dir),
+                   "adapters": sorted(policy.adapters)},  # tasks with their own LoRA adapter (empty: shared)
         "decoder": {"config": dataclasses.asdict(dcfg), "checkpoint": str(decoder_dir.resolve()),
                     "checkpoint_sha256": {n: sha256_file(decoder_dir / n) for n in ("decoder.safetensors",
                                                                                    "decoder.json")},

@@ -16,9 +16,9 @@ SCHEMA = "eventvla.policy.train:TrainConfig"
 
 
 def _run(cfg):
-    from eventvla.policy.train import train
+    from eventvla.policy.train import finetune
 
-    final = train(cfg)
+    final = finetune(cfg)
     typer.echo(f"policy checkpoint: {final}")
 
 
@@ -50,8 +50,11 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """LoRA fine-tuning of a base checkpoint (init_from=) on the dataset's static episodes.
 
-        Normalisation comes from the dataset's stats; writes <output_dir>/final (PEFT adapter, base
-        copy or reference, processors, stats, resolved config), resumable checkpoints and metrics.jsonl.
+        Trains in the base's normalisation when the spaces match (normalization=auto); writes
+        <output_dir>/final (PEFT adapter, base copy or reference, processors, stats, resolved config),
+        resumable checkpoints and metrics.jsonl. adapters=per_task trains one LoRA adapter per task on
+        that task's episodes (<output_dir>/tasks/<task>/, the same loop) and combines them into one
+        checkpoint of named adapters, each selected by the request's task downstream.
         Several GPUs: accelerate launch -m eventvla.cli finetune ... (the same loop).
         """
         from eventvla.policy.train import TrainConfig

@@ -362,6 +362,7 @@ def _episode_row(info, horizon: int) -> dict:
 
 def _label_one(policy, dataset, ranges, info, cfg: BuildEventsConfig, passes, gw, bar, hook,
                dims: list[int] | None) -> None:
+    policy.use_task(info.task)  # a policy with one LoRA adapter per task labels with the episode's
     start, stop = ranges[info.episode_index]
     frames = EpisodeFrames(dataset, start, stop, cache=cfg.literal)
     actions = episode_actions(dataset, start, stop)

@@ -137,6 +137,11 @@ class EventInferenceEngine(InferenceEngine):
         self._hold = hold
         checkpoint = policy.config.pretrained_path
         self.handle = handle_for_lerobot_policy(policy, checkpoint)
+        exported_for = self.handle.metadata.get("adapter_task")
+        if exported_for and config.bundle_task and exported_for != config.bundle_task:
+            raise InputError(f"--policy.path={checkpoint} holds the LoRA adapter of task {exported_for!r}, "
+                             f"--inference.bundle_task={config.bundle_task!r}: export the policy for that task "
+                             "(python -m eventvla.lerobot_plugin.export_policy ... --task)")
         if len(ordered_action_keys) != self.handle.action_dim:
             raise InputError(f"the robot takes {len(ordered_action_keys)} actions {ordered_action_keys}; the "
                              f"policy at {checkpoint} predicts {self.handle.action_dim}")

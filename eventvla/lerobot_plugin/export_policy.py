@@ -3,7 +3,8 @@
 Writes what ``lerobot-rollout --policy.path=OUT`` loads (``eventvla.policy.adapter.export_lerobot_checkpoint``:
 the LoRA merged into its base, ``config.json`` of type ``eventvla_pi05`` with the variant sizes,
 lerobot's processor files, the tokenizer, eventvla's metadata). CHECKPOINT is an eventvla policy
-checkpoint or a training run folder (its ``final/``).
+checkpoint or a training run folder (its ``final/``); one fine-tuned with one adapter per task is
+exported for one task (``--task pick_place``).
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ def main(argv: list[str] | None = None) -> None:
                                      description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", help="eventvla policy checkpoint (e.g. runs/sim/finetune/final)")
     parser.add_argument("out", help="output folder for lerobot's --policy.path")
+    parser.add_argument("--task", default=None, help="with one LoRA adapter per task (finetune adapters=per_task): "
+                        "the task whose adapter is exported (merged); the engine's --inference.bundle_task")
     args = parser.parse_args(argv)
-    print(export_lerobot_checkpoint(args.checkpoint, args.out))
+    print(export_lerobot_checkpoint(args.checkpoint, args.out, task=args.task))
 
 
 if __name__ == "__main__":

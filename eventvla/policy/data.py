@@ -22,7 +22,7 @@ from eventvla.episodes import read_episode_infos
 from eventvla.errors import MissingInputError
 from eventvla.keys import ACTION, STATE, TASK
 
-SELECTIONS = ("static", "dynamic", "all")
+SELECTIONS = ("static", "dynamic", "all", "none")
 #: Keys of a dataset item that the policy uses (the rest, e.g. stamps, stays out of batches).
 
 
@@ -31,7 +31,8 @@ def select_episodes(root: Path | str, condition: str, exclude: list[int] | tuple
     """Episode indices of a condition (``static``, ``dynamic`` or ``all``) from the sidecar.
 
     ``by_task`` maps a task to the condition its episodes are selected by instead (e.g.
-    ``{"moving_target": "all"}``); tasks it does not name take ``condition``.
+    ``{"moving_target": "all"}``, or ``none`` to leave the task out); tasks it does not name take
+    ``condition``.
 
     Raises:
         ValueError: unknown condition, a task the dataset does not hold, or no episode matches.

@@ -101,9 +101,11 @@ def evaluate_policy(checkpoint: Path | str, dataset_root: Path | str, anchor_str
 
 
 def _score(policy, root, episodes, stride, batch_size):
-    """Yields one row per full-chunk anchor of ``episodes``: the errors of the policy and of holding."""
+    """Yields one row per full-chunk anchor of ``episodes``: the errors of the policy and of holding
+    (task by task: a policy with one LoRA adapter per task predicts each episode with its task's)."""
     import torch
 
+    from eventvla.episodes import read_episode_infos
     from eventvla.policy.data import open_dataset
     from eventvla.policy.memory import arrow_table, column_array
 
@@ -111,16 +113,20 @@ def _score(policy, root, episodes, stride, batch_size):
     table = arrow_table(ds.hf_dataset)
     ep_col, frame_col = column_array(table, "episode_index"), column_array(table, "frame_index")
     action_col = column_array(table, ACTION).astype(np.float32)
-    todo = []
+    task_of = {e.episode_index: e.task for e in read_episode_infos(root)}
+    todo: dict[str, list] = {}
     for ep in episodes:
         rows = np.flatnonzero(ep_col == ep)
         n = len(rows)
         for j in range(0, n - policy.chunk_size + 1, stride):
             prev = rows[max(j - 1, 0)]  # the command being executed when frame j was observed
-            todo.append((int(ep), int(frame_col[rows[j]]), int(rows[j]), action_col[prev]))
+            todo.setdefault(task_of[int(ep)], []).append((int(ep), int(frame_col[rows[j]]), int(rows[j]), action_col[prev]))
     xyz = slice(0, min(3, policy.action_dim))
-    for start in range(0, len(todo), batch_size):
-        part = todo[start:start + batch_size]
+    parts = []
+    for task, anchors in todo.items():
+        parts += [(task, anchors[k:k + batch_size]) for k in range(0, len(anchors), batch_size)]
+    for task, part in parts:
+        policy.use_task(task)
         items = [ds[r] for _, _, r, _ in part]
         out = policy.predict_chunk(policy.make_batch(items),
                                    policy.flow_noise([ep * 100_003 + j for ep, j, _, _ in part]))

@@ -35,6 +35,7 @@ from eventvla.training import (
 )
 
 NORMALIZATION = ("auto", "base", "dataset")
+ADAPTERS = ("shared", "per_task")
 
 
 class TrainError(InputError):
@@ -106,6 +107,10 @@ class TrainConfig:
             target under it (relative dx = 0 in base units need not be 0 in the demos'), so a
             fine-tune with the dataset's stats first spends its steps undoing that.
         augment: Training-time image augmentation (random shifts); inference never augments.
+        adapters: ``shared``: one set of trained weights for every task; ``per_task`` (LoRA only): one
+            LoRA adapter per task of the dataset, each trained by this loop on that task's episodes
+            alone (``<output_dir>/tasks/<task>/``) and combined into one checkpoint of peft named
+            adapters (:func:`finetune`), so that one task's fine-tune cannot trade another's away.
         aux: Privileged auxiliary supervision (off by default): regress ``aux.feature`` (the sim's
             scene state) from the vision tokens through a head outside the policy; off, with a
             message, when the dataset has no such feature (:mod:`eventvla.policy.auxiliary`).
@@ -132,9 +137,60 @@ class TrainConfig:
     normalization: str = "auto"
     augment: AugmentSettings = field(default_factory=AugmentSettings)
     aux: AuxSettings = field(default_factory=AuxSettings)
+    adapters: str = "shared"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
+
+
+def finetune(cfg: TrainConfig) -> Path:
+    """:func:`train`, or with ``adapters=per_task`` one LoRA fine-tune per task (each :func:`train` on its
+    task's episodes, resumable, in ``<output_dir>/tasks/<task>/``) combined into ``<output_dir>/final``
+    (``eventvla.policy.adapter.combine_task_adapters``). Returns ``final``, or the checkpoint to resume
+    from when ``max_steps_per_run`` stopped a task's run early.
+
+    Raises:
+        TrainError: ``adapters`` unknown, per-task adapters without LoRA or with the dataset's
+            normalisation (the adapters of one policy share one), or what :func:`train` raises.
+    """
+    import dataclasses
+
+    from eventvla.config import save_resolved
+    from eventvla.episodes import read_episode_infos
+    from eventvla.io import is_done, mark_done
+    from eventvla.policy import adapter
+
+    if cfg.adapters not in ADAPTERS:
+        raise TrainError(f"adapters={cfg.adapters!r}, expected one of {ADAPTERS}")
+    if cfg.adapters == "shared":
+        return train(cfg)
+    if not cfg.lora.enabled or cfg.normalization == "dataset":
+        raise TrainError("adapters=per_task trains LoRA adapters of one base in its normalisation: it needs "
+                         f"lora.enabled=true and normalization auto|base (got lora.enabled={cfg.lora.enabled}, "
+                         f"normalization={cfg.normalization})")
+    out = Path(cfg.output_dir)
+    if is_done(out):
+        raise TrainError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
+    try:
+        tasks = sorted({e.task for e in read_episode_infos(cfg.dataset_dir)})
+    except FileNotFoundError as err:
+        raise TrainError(f"dataset_dir={cfg.dataset_dir}: {err}") from err
+    finals = {}
+    for task in tasks:
+        only = {**cfg.episodes_by_task, **{other: "none" for other in tasks if other != task}}
+        sub = dataclasses.replace(cfg, adapters="shared", output_dir=str(out / "tasks" / task), episodes_by_task=only)
+        sub_out = Path(sub.output_dir)
+        result = sub_out / "final" if is_done(sub_out) else train(sub)
+        if not is_done(sub_out):
+            return result  # stopped by max_steps_per_run: rerun to continue
+        finals[task] = result
+    try:
+        final = adapter.combine_task_adapters(finals, out / "final")
+    except adapter.PolicyCheckpointError as err:
+        raise TrainError(str(err)) from err
+    save_resolved(cfg, out)
+    mark_done(out, {"final": "final", "adapters": list(finals), "steps": cfg.steps, "seed": cfg.seed})
+    return final
 
 
 def train(cfg: TrainConfig) -> Path:

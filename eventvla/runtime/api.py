@@ -141,9 +141,17 @@ def answer_requests(policy: Any, requests: list[InferenceRequest], seeds: list[i
     same noise whatever it is batched with; the leftover arrives in robot units and is mapped into the
     model frame of the request's own state.
 
+    A policy with one LoRA adapter per task answers with ``task``'s (``PolicyHandle.use_task``; a policy
+    with one set of weights ignores it).
+
     Args:
+        task: The task the requests belong to (selects the adapter; the instruction when an
+            observation carries none).
         frames: The requests' observations as frame dicts (read at request time); None: read now.
     """
+    use_task = getattr(policy, "use_task", None)
+    if use_task is not None:
+        use_task(task)
     frames = frames or [observation_frame(r.observation, policy.cameras, task) for r in requests]
     out: list[ChunkResult | None] = [None] * len(requests)
     groups: dict[tuple, list[int]] = {}

@@ -45,6 +45,7 @@ from eventvla.policy.adapter.checkpoints import (
     TOKENIZER_SUBDIR,
     PolicyCheckpointError,
     build_policy,
+    combine_task_adapters,
     load_policy,
     read_metadata,
     resolve_checkpoint,
@@ -72,7 +73,7 @@ __all__ = [
     "ABS_ACTION_STATS", "BASE_SUBDIR", "DEFAULT_LORA_TARGETS", "FORMAT", "LEROBOT_POLICY_TYPE", "METADATA_FILE",
     "STATS_FILE", "TOKENIZER_SUBDIR", "ChunkOutput", "EventvlaPI05Config", "EventvlaPI05Policy", "PI05Config",
     "PI05Policy", "PolicyBatch", "PolicyCheckpointError", "PolicyHandle", "VisionEncoder", "build_policy",
-    "camera_features", "export_lerobot_checkpoint", "handle_for_lerobot_policy", "load_policy", "projector",
+    "camera_features", "combine_task_adapters", "export_lerobot_checkpoint", "handle_for_lerobot_policy", "load_policy", "projector",
     "projector_outputs",
     "read_metadata", "resolve_checkpoint", "save_policy", "stats_from_json", "stats_to_json", "torch_dtype",
     # the parts that benchmarks/runtime_bundle_latency.py builds a meta-device pi05 from

@@ -27,7 +27,7 @@ from eventvla.io import atomic_write_json
 from eventvla.keys import image_keys
 from eventvla.policy.adapter.batches import _as_tensor_stats, stats_from_json, stats_to_json
 from eventvla.policy.adapter.handle import PolicyHandle
-from eventvla.policy.adapter.lora import load_lora, save_lora
+from eventvla.policy.adapter.lora import BASE_SUBDIR, load_lora, load_named_adapter, save_lora
 from eventvla.policy.adapter.sizes import _construct, _lerobot_config, _resolve_device
 from eventvla.policy.tokenizer import shipped_tokenizer_dir
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
@@ -158,7 +158,7 @@ def read_metadata(checkpoint_dir: Path | str) -> dict:
 
 
 def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, device: str | None = None,
-                merge_lora: bool = True) -> PolicyHandle:
+                merge_lora: bool = True, task: str | None = None) -> PolicyHandle:
     """Loads a checkpoint written by :func:`save_policy`, applying its variant's sizes before building.
 
     ``checkpoint_dir`` may also be a training run directory (its ``final/`` is used).
@@ -167,6 +167,10 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
         expect_variant: Fail unless the checkpoint is of this variant.
         device: Overrides the recorded ``policy.device`` (``auto``/``cpu``/``cuda``).
         merge_lora: Merge a LoRA adapter into the base weights (a plain PI05Policy); else keep PEFT layers.
+            A checkpoint with one adapter per task (``eventvla.json["adapters"]``) keeps them all as
+            PEFT layers (``PolicyHandle.use_task`` picks one), unless ``task`` is given.
+        task: With a per-task checkpoint, load only this task's adapter (merged when ``merge_lora``):
+            one set of weights, as a single-adapter checkpoint loads.
 
     Raises:
         PolicyCheckpointError: not an eventvla checkpoint, another variant, or weights that do not fit.
@@ -189,9 +193,20 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
             base = load_policy(base_dir if base_dir.is_absolute() else root / base_dir, meta["variant"], device)
         else:
             base = build_policy(pcfg, meta["features"], None, device=device)
-        policy, peft_model = load_lora(base.policy, root, merge_lora)
+        adapters = dict(meta.get("adapters") or {})
+        if task is not None and adapters and task not in adapters:
+            raise PolicyCheckpointError(f"{root}: no LoRA adapter for task {task!r} (this checkpoint has one per "
+                                        f"task: {sorted(adapters)})")
+        one = task if adapters and task is not None else None
+        policy, peft_model = load_lora(base.policy, root, merge_lora, adapters,
+                                       merge_task=one if merge_lora else None)
+        if one is not None:  # one task's weights: what a single-adapter checkpoint of that task would be
+            meta = {k: v for k, v in meta.items() if k != "adapters"}
+            meta["adapter_task"] = one
+            adapters = {one: adapters[one]} if not merge_lora else {}
         handle = PolicyHandle(policy, base.spec, pcfg, stats or base.stats, tokenizer or base.tokenizer_dir, meta)
         handle.peft_model = peft_model
+        handle.adapters = adapters if peft_model is not None else {}
         handle.policy.eval()
         return handle
     spec = VariantSpec.from_dict(meta["sizes"])
@@ -205,3 +220,58 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
                                     f"(sizes {spec.vlm}): {str(err)[:400]}") from err
     policy.eval()
     return PolicyHandle(policy, spec, pcfg, stats, tokenizer, meta)
+
+
+def combine_task_adapters(checkpoints: dict[str, Path | str], out_dir: Path | str) -> Path:
+    """One checkpoint holding each task's LoRA adapter under the task's name (peft's named adapters), from
+    single-adapter fine-tunes of one base: ``eventvla.json["adapters"]`` maps task -> adapter,
+    ``training["per_task"]`` keeps each fine-tune's record. ``load_policy`` of it serves every task
+    (``PolicyHandle.use_task``).
+
+    Raises:
+        PolicyCheckpointError: a checkpoint that is not a LoRA fine-tune, task names peft cannot use,
+            or fine-tunes of other bases, variants or normalisation statistics (one policy has one).
+    """
+    import hashlib
+    import re
+
+    from eventvla.io import atomic_dir
+
+    roots = {task: resolve_checkpoint(path) for task, path in checkpoints.items()}
+    if not roots:
+        raise PolicyCheckpointError("combine_task_adapters: no checkpoints")
+    metas = {task: read_metadata(root) for task, root in roots.items()}
+
+    def digest(root: Path, name: str) -> str:
+        path = root / name
+        return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
+
+    first = next(iter(roots))
+    for task, meta in metas.items():
+        root = roots[task]
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", task):
+            raise PolicyCheckpointError(f"task {task!r}: an adapter name must be an identifier (letters, digits, _)")
+        if meta["kind"] != "lora" or meta.get("adapters") or meta.get("base_checkpoint") != BASE_SUBDIR:
+            raise PolicyCheckpointError(f"{root}: expected a single-adapter LoRA fine-tune with its base copied "
+                                        f"(kind {meta['kind']!r}, base {meta.get('base_checkpoint')!r})")
+        for name in (f"{BASE_SUBDIR}/model.safetensors", STATS_FILE):
+            if digest(root, name) != digest(roots[first], name):
+                raise PolicyCheckpointError(f"{root}/{name} differs from {roots[first]}/{name}: the task adapters of "
+                                            "one policy need one base and one normalisation (normalization=base)")
+    from peft import PeftModel
+
+    base = load_policy(roots[first] / BASE_SUBDIR, metas[first]["variant"], device="cpu")
+    peft_model = PeftModel.from_pretrained(base.policy, str(roots[first]), adapter_name=first)
+    for task, root in list(roots.items())[1:]:
+        load_named_adapter(peft_model, root, task)
+    meta = {k: v for k, v in metas[first].items() if k not in ("training", "base_checkpoint")}
+    meta["adapters"] = {task: task for task in roots}
+    meta["training"] = {"per_task": {task: m.get("training", {}) for task, m in metas.items()}}
+    meta["base_checkpoint"] = str((roots[first] / BASE_SUBDIR).resolve())
+    stats = stats_from_json(json.loads((roots[first] / STATS_FILE).read_text()))
+    handle = PolicyHandle(peft_model.base_model.model, base.spec, PolicyConfig(**metas[first]["policy_config"]),
+                          stats, roots[first] / TOKENIZER_SUBDIR, meta)
+    handle.peft_model = peft_model
+    with atomic_dir(Path(out_dir), overwrite=True) as tmp:
+        save_policy(handle, tmp)
+    return Path(out_dir)

@@ -48,6 +48,8 @@ class PolicyHandle:
             saved): 1 = pi05's standard normal (training's and lerobot's sampling); below 1 samples
             nearer the flow's mode, 0 = the deterministic flow from zero noise (every seed gives the
             same chunk).
+        adapters: Task -> peft adapter name of a checkpoint with one LoRA adapter per task (kept as
+            PEFT layers; :meth:`use_task` activates one); empty: one set of weights for every task.
     """
 
     def __init__(self, policy: PI05Policy, spec: VariantSpec, pcfg: PolicyConfig, stats: dict | None,
@@ -58,10 +60,34 @@ class PolicyHandle:
         self.tokenizer_dir = Path(tokenizer_dir) if tokenizer_dir else None
         self.metadata = dict(metadata or {})
         self.peft_model = None
+        self.adapters: dict[str, str] = {}
         self._rtc_config = rtc_config
         self._rtc_processor = None
         self._processors = None
         self.noise_scale = 1.0
+
+    # -- tasks
+    def use_task(self, task: str | None) -> None:
+        """Activates the task's LoRA adapter (a checkpoint with one adapter per task); a policy with one
+        set of weights serves every task and ignores this.
+
+        Raises:
+            ValueError: a per-task policy asked for a task it has no adapter for (or for none).
+        """
+        if not self.adapters:
+            return
+        if task not in self.adapters:
+            raise ValueError(f"this policy has one LoRA adapter per task ({sorted(self.adapters)}); "
+                             f"no adapter for task {task!r}")
+        self.peft_model.set_adapter(self.adapters[task])  # on the shared model: an RTC twin sees it too
+
+    @property
+    def active_task(self) -> str | None:
+        """The task whose adapter is active (None: one set of weights for every task)."""
+        if not self.adapters:
+            return None
+        active = self.peft_model.active_adapter
+        return next((t for t, n in self.adapters.items() if n == active), None)
 
     # -- description
     @property

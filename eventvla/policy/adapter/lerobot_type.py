@@ -65,8 +65,12 @@ class EventvlaPI05Policy(PI05Policy):
             super().__init__(config, **kwargs)
 
 
-def export_lerobot_checkpoint(checkpoint_dir: Path | str, out_dir: Path | str) -> Path:
+def export_lerobot_checkpoint(checkpoint_dir: Path | str, out_dir: Path | str, task: str | None = None) -> Path:
     """Writes a checkpoint that lerobot's own tools load with ``--policy.path=out_dir``.
+
+    A checkpoint with one LoRA adapter per task is exported for one ``task`` (its adapter merged;
+    ``eventvla.json["adapter_task"]`` names it and the event engine checks it against
+    ``--inference.bundle_task``): lerobot loads one set of weights per policy folder.
 
     The policy (a LoRA adapter merged into its base) is saved with ``config.json`` of type
     :data:`LEROBOT_POLICY_TYPE` carrying the variant sizes, beside lerobot's processor files, the
@@ -74,9 +78,14 @@ def export_lerobot_checkpoint(checkpoint_dir: Path | str, out_dir: Path | str) -
     Needs :mod:`eventvla.policy.adapter` imported in the lerobot process (eventvla's plugin does it).
 
     Raises:
-        PolicyCheckpointError: ``checkpoint_dir`` is not an eventvla checkpoint.
+        PolicyCheckpointError: ``checkpoint_dir`` is not an eventvla checkpoint, or it has one adapter
+            per task and ``task`` names none of them.
     """
-    handle = load_policy(checkpoint_dir, device="cpu")
+    meta = read_metadata(resolve_checkpoint(checkpoint_dir))
+    if meta.get("adapters") and task is None:
+        raise PolicyCheckpointError(f"{checkpoint_dir}: one LoRA adapter per task ({sorted(meta['adapters'])}); "
+                                    "export it for one task (task=..., --task)")
+    handle = load_policy(checkpoint_dir, device="cpu", task=task if meta.get("adapters") else None)
     base = handle.policy.config
     values = {f.name: getattr(base, f.name) for f in dataclasses.fields(base) if f.init}
     config = EventvlaPI05Config(**values, eventvla_variant=json.dumps(handle.spec.to_dict()))

@@ -52,12 +52,42 @@ def save_lora(peft_model: Any, out: Path, meta: dict[str, Any]) -> None:
     meta["kind"] = "lora"
 
 
-def load_lora(base_policy: PI05Policy, root: Path, merge: bool) -> tuple[PI05Policy, Any]:
+def load_lora(base_policy: PI05Policy, root: Path, merge: bool, adapters: dict[str, str] | None = None,
+              merge_task: str | None = None) -> tuple[PI05Policy, Any]:
     """The adapter in ``root`` on ``base_policy``: merged into plain weights (``merge``), or kept as PEFT
-    layers. Returns the policy and the PEFT model (None when merged)."""
+    layers. Returns the policy and the PEFT model (None when merged).
+
+    With ``adapters`` (task -> adapter name; each in ``root/<name>/``, as peft saves named adapters)
+    every adapter is loaded by name and kept as PEFT layers, unless ``merge_task`` names the one task
+    whose adapter is merged into plain weights (the others dropped)."""
     from peft import PeftModel
 
-    peft_model = PeftModel.from_pretrained(base_policy, str(root))
-    if merge:
-        return peft_model.merge_and_unload(), None
+    if not adapters:
+        peft_model = PeftModel.from_pretrained(base_policy, str(root))
+        if merge:
+            return peft_model.merge_and_unload(), None
+        return peft_model.base_model.model, peft_model
+    names = list(adapters.values()) if merge_task is None else [adapters[merge_task]]
+    peft_model = PeftModel.from_pretrained(base_policy, str(root / names[0]), adapter_name=names[0])
+    for name in names[1:]:
+        load_named_adapter(peft_model, root / name, name)
+    if merge_task is not None:
+        return peft_model.merge_and_unload(adapter_names=names), None
+    peft_model.set_adapter(names[0])
     return peft_model.base_model.model, peft_model
+
+
+def load_named_adapter(peft_model: Any, path: Path | str, name: str) -> None:
+    """``peft_model.load_adapter(path, adapter_name=name)``. peft 0.22 then warns that the *other* adapters'
+    keys are missing from this adapter's file (it checks the whole model's LoRA keys); that warning is
+    dropped, any other (this adapter's own keys missing) is passed on."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        peft_model.load_adapter(str(path), adapter_name=name)
+    for w in caught:
+        text = str(w.message)
+        if text.startswith("Found missing adapter keys") and f".{name}." not in text:
+            continue
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
