@@ -98,6 +98,7 @@ class Accounting:
         self._pending_jump: int | None = None  # chunk whose first executed action is still to come
         self.estimator_failures: list[dict] = []
         self.stale_frames: list[dict] = []
+        self.estimator_slot_misses = 0  # evaluations skipped while the previous one still computed
         self.stopped: str | None = None
 
     def reject(self, rec: ChunkRecord, tick: int, reason: str) -> None:
@@ -160,6 +161,7 @@ class Accounting:
             "mean_inference_s": float(np.mean([c.inference_s for c in arrived])) if arrived else None,
             "rejected_chunks": sum(c.rejected is not None for c in self.chunks),
             "estimator_failures": len(self.estimator_failures),
+            "estimator_slot_misses": self.estimator_slot_misses,
             "stale_frames": {"score": sum(f["refused"] == "score" for f in self.stale_frames),
                              "inference": sum(f["refused"] == "inference" for f in self.stale_frames)},
             "max_delay_steps": max((c.delay_steps for c in arrived), default=None),

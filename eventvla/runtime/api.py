@@ -273,6 +273,8 @@ class Controller:
         max_frame_age_s: Oldest camera frames (the observation's ``image_age_s``) scored or sent to the
             policy; None: no bound.
         inference_timeout_s: Wall clock: an inference running longer stops the runtime (a hung worker).
+        estimator_latency: A ``LatencyModel`` of each estimator evaluation's compute time (ticks; sim
+            time): an evaluation that outlasts its slot skips the next (``Runtime``).
         **overrides: SchedulerConfig fields to change (e.g. ``gap_steps=5``, ``delay_steps=8``,
             ``adaptive_margin=True``).
     """
@@ -281,7 +283,8 @@ class Controller:
                  task: str | None = None, clock: str | Clock = "wall", seed: int = 0,
                  hold_fn: Callable[[Any], np.ndarray] | None = None, estimator: Estimator | None = None,
                  threshold: float | None = None, trigger: str = "decoder", max_failures: int = 3,
-                 max_frame_age_s: float | None = None, inference_timeout_s: float | None = None, **overrides: Any):
+                 max_frame_age_s: float | None = None, inference_timeout_s: float | None = None,
+                 estimator_latency: Any = None, **overrides: Any):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         if isinstance(scheduler, SchedulerConfig):
             cfg = scheduler
@@ -306,7 +309,7 @@ class Controller:
             estimator = BundleEstimator(self.bundle, trigger=trigger, task=task)
         self.scheduler_config = cfg
         self.runtime = Runtime(sched, policy, estimator, clock, hold_fn=hold_fn, max_failures=max_failures,
-                               max_frame_age_s=max_frame_age_s)
+                               max_frame_age_s=max_frame_age_s, estimator_latency=estimator_latency)
 
     def step(self, observation: Any) -> np.ndarray:
         """The action (action_dim,) float32 to send at this control tick."""

@@ -10,7 +10,9 @@ late (a deadline miss; with zero margin the buffer runs dry and the robot holds 
   another process on the GPU);
 * ``trace``: the measured delays of ``trace`` (ticks), in order, cycled.
 
-Each trial seeds its own generator, so the same seed draws the same delays.
+Each trial seeds its own generator, so the same seed draws the same delays. The estimator's compute
+time can follow a model too (``Runtime(estimator_latency=...)``: planned 1 tick, the evaluation fits in
+the tick it runs in); an evaluation that outlasts its 15 Hz slot costs the next slot (counted).
 
 Usage:
     model = LatencyModel(LatencyConfig(kind="jitter", sigma=0.3), seed=1000)
@@ -65,11 +67,12 @@ class LatencyModel:
     Args:
         cfg: The model.
         seed: Seed of this trial's generator.
+        stream: Separates independent draws of one seed (the policy's delays and the estimator's).
     """
 
-    def __init__(self, cfg: LatencyConfig, seed: int = 0):
+    def __init__(self, cfg: LatencyConfig, seed: int = 0, stream: int = 7919):
         self.cfg = cfg
-        self._rng = np.random.default_rng([int(seed), 7919])
+        self._rng = np.random.default_rng([int(seed), int(stream)])
         self._next = 0
         self.sampled: list[int] = []
 
@@ -88,3 +91,7 @@ class LatencyModel:
             self._next += 1
         self.sampled.append(delay)
         return delay
+
+
+#: The stream of the estimator's draws (``LatencyModel(cfg, seed, stream=ESTIMATOR_STREAM)``).
+ESTIMATOR_STREAM = 104723

@@ -27,6 +27,9 @@ engine) gets the same response:
 * an observation whose camera frames are older than ``max_frame_age_s`` (its ``image_age_s``, as the
   robot driver or the sim's camera-stall fault reports it): nothing is scored on it and no inference
   starts from it (both counted in ``stale_frames``); the scheduler asks again on the next tick;
+* an estimator evaluation that outlasts its slot (``estimator_latency``, a latency model of its compute
+  time in ticks, planned 1): its score counts from its last tick on, and every evaluation due while
+  it still computes is skipped (``estimator_slot_misses``);
 * a wall-clock inference worker that died, or an inference running past the clock's ``timeout_s``
   (``ThreadClock``): detected on the next tick; the chunk is rejected and the runtime stops at once
   (nothing can run on a dead or hung worker).
@@ -134,12 +137,14 @@ class Runtime:
         max_frame_age_s: Oldest camera frames scored or sent to the policy (None: no bound).
         frame_age_fn: The age (s) of an observation's camera frames, or None when unknown; default
             its ``image_age_s`` (attribute or dict key).
+        estimator_latency: A ``LatencyModel`` of each estimator evaluation's compute time in ticks
+            (planned 1: done within its own tick); None: every evaluation takes no time.
     """
 
     def __init__(self, scheduler: ChunkScheduler, policy_fn: PolicyFn, estimator: Estimator | None = None,
                  clock: Clock | None = None, hold_fn: Callable[[Any], np.ndarray] | None = None,
                  max_failures: int = 3, max_frame_age_s: float | None = None,
-                 frame_age_fn: Callable[[Any], float | None] | None = None):
+                 frame_age_fn: Callable[[Any], float | None] | None = None, estimator_latency: Any = None):
         if scheduler.uses_estimator and estimator is None:
             raise ValueError(f"scheduler {scheduler.name!r} needs an estimator")
         if max_failures < 1:
@@ -149,6 +154,7 @@ class Runtime:
         self.max_failures = int(max_failures)
         self.max_frame_age_s = max_frame_age_s
         self.frame_age_fn = frame_age_fn or frame_age_of
+        self.estimator_latency = estimator_latency
         self.scheduler, self.policy_fn, self.estimator = scheduler, policy_fn, estimator
         self.clock = clock if clock is not None else SimClock()
         self.hold_fn = hold_fn or setpoint_of
@@ -167,6 +173,8 @@ class Runtime:
         self._last_action: np.ndarray | None = None
         self._failures = 0  # rejected inferences in a row
         self._action_dim: int | None = None
+        self._pending_score: tuple[int, TickRecord, float] | None = None  # (ready tick, row, score)
+        self._estimator_busy_until = -1
         self.score_due = False
 
     @property
@@ -192,8 +200,16 @@ class Runtime:
             if self.clock.ready(self._job[0]):
                 row.arrived = self._arrive(tick)
         sched = self.scheduler
+        if self._pending_score is not None and tick >= self._pending_score[0]:
+            _ready, scored_row, value = self._pending_score
+            self._pending_score = None
+            scored_row.score = value
+            sched.observe_score(value)
         self.score_due = bool(sched.uses_estimator and self._job is None and self._arrival_tick is not None
                               and (tick - self._arrival_tick) % sched.estimator_every == 0)
+        if self.score_due and tick <= self._estimator_busy_until:
+            self.score_due = False
+            self.accounting.estimator_slot_misses += 1
         if self.score_due and self._stale(observation, tick, "score"):
             self.score_due = False
         return row
@@ -230,6 +246,11 @@ class Runtime:
         value = None if isinstance(score, str) else float(score)
         if value is None or not np.isfinite(value):
             self.accounting.estimator_failure(row.tick, score if isinstance(score, str) else f"non-finite score {value}")
+            return
+        ticks = 1 if self.estimator_latency is None else int(self.estimator_latency.sample(1))
+        if ticks > 1:  # computes over this tick and the next ticks - 1: counts from its last one
+            self._pending_score = (row.tick + ticks - 1, row, value)
+            self._estimator_busy_until = row.tick + ticks - 1
             return
         row.score = value
         self.scheduler.observe_score(row.score)
@@ -268,6 +289,7 @@ class Runtime:
             request.prev_chunk_left_over = self.buffer.actions.copy() if len(self.buffer) else None
             request.execution_horizon = sched.execution_horizon
         sched.reset()  # a new anchor: the consecutive count starts again
+        self._pending_score = None  # a score of the old anchor still computing is of no use any more
         try:
             job = self.clock.submit(lambda: self.policy_fn(request), sched.delay_steps)
         except RuntimeError as err:  # a wall clock whose worker is gone: nothing can run any more

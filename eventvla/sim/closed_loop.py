@@ -172,7 +172,7 @@ class Replayer:
     def run_trials(self, method: str, setting: str, trials: list[int], seed: int = 0, time_limit_s: float = 12.0,
                    delay_steps: int | None = None, video: VideoOptions | None = None,
                    video_paths: list[Path | str | None] | None = None,
-                   latency: Any = None) -> list[dict[str, Any]]:
+                   latency: Any = None, estimator_latency: Any = None) -> list[dict[str, Any]]:
         """Runs several trials of one method and setting in lockstep and returns their records.
 
         Each trial has its own world, runtime and seeded flow noise; the worlds step together, and on
@@ -187,13 +187,15 @@ class Replayer:
             video_paths: Per trial, where to write its mp4 (None: no video).
             latency: A ``LatencyConfig`` of the simulated inference delay (None: exactly d); each trial
                 draws with its own seed and records the delays (``latency.sampled``).
+            estimator_latency: A ``LatencyConfig`` of each estimator evaluation's compute time (ticks,
+                planned 1); None: none. Recorded as ``estimator_latency.sampled``.
             (the rest as :meth:`run_trial`)
         """
         from contextlib import ExitStack
 
         from eventvla.runtime.api import BatchedPolicy, BundleEstimator, Controller
         from eventvla.runtime.clock import SimClock
-        from eventvla.runtime.latency import LatencyConfig, LatencyModel
+        from eventvla.runtime.latency import ESTIMATOR_STREAM, LatencyConfig, LatencyModel
         from eventvla.runtime.loop import run_episodes
         from eventvla.runtime.schedulers import build_scheduler
         from eventvla.sim.expert import ORACLE_THRESHOLD, ExpertChunks, PerturbationOracle
@@ -208,7 +210,8 @@ class Replayer:
         max_steps = int(round(time_limit_s * sched.control_hz))
         video_paths = list(video_paths or [None] * len(trials))
         latency = latency or LatencyConfig()
-        models = []
+        estimator_latency = estimator_latency or LatencyConfig()
+        models, estimator_models = [], []
         batcher = None
         # one estimator for every trial of the group (its scores batch; eventvla.runtime.loop.score_all)
         bundle_estimator = BundleEstimator(self.bundle, trigger=trigger, task=task) \
@@ -236,10 +239,13 @@ class Replayer:
                     if bundle_estimator is not None and not oracle:
                         policy = _with_anchor(expert, bundle_estimator)
                 models.append(LatencyModel(latency, seed=trial_seed))
+                estimator_models.append(None if estimator_latency.is_fixed else
+                                        LatencyModel(estimator_latency, seed=trial_seed, stream=ESTIMATOR_STREAM))
                 ctl = stack.enter_context(Controller(
                     self.bundle, policy, scheduler=sched, task=task, clock=SimClock(sched.control_hz, models[-1]),
                     seed=trial_seed,
-                    estimator=estimator, threshold=ORACLE_THRESHOLD if oracle else None, trigger=trigger))
+                    estimator=estimator, threshold=ORACLE_THRESHOLD if oracle else None, trigger=trigger,
+                    estimator_latency=estimator_models[-1]))
                 trial_frames: list[np.ndarray] = []
                 hooks.append(None if video_path is None else
                              (lambda _t, obs, _a, into=trial_frames: into.append(obs.images["front"])))
@@ -249,12 +255,14 @@ class Replayer:
                          "perturbations": [p.to_json() for p in w.perturbations], "done": bool(w.done),
                          "contact": bool(w.obstacle_contact), "sim_t": w.t} for w in worlds]
         out = []
-        for trial, ctl, result, outcome, trial_frames, path, model in zip(
-                trials, controllers, results, outcomes, frames, video_paths, models, strict=True):
+        for trial, ctl, result, outcome, trial_frames, path, model, est_model in zip(
+                trials, controllers, results, outcomes, frames, video_paths, models, estimator_models, strict=True):
             record = self._record(method, setting, trial, seed, time_limit_s, sched, ctl, result, outcome,
                                   "perturbation_oracle" if oracle else f"bundle:{trigger}")
             if not latency.is_fixed:  # (absent for the fixed latency: the records of before stay byte-identical)
                 record["latency"] = {**dataclasses.asdict(latency), "sampled": list(model.sampled)}
+            if est_model is not None:
+                record["estimator_latency"] = {**dataclasses.asdict(estimator_latency), "sampled": list(est_model.sampled)}
             if path is not None and trial_frames:
                 write_trial_video(path, trial_frames, record, video or VideoOptions(enabled=True))
             out.append(record)

@@ -65,6 +65,9 @@ class TrialSettings:
         latency: The simulated inference latency (``eventvla.runtime.latency``): ``fixed`` (exactly d,
             the default), ``jitter``, ``spikes`` or ``trace``; each trial draws its delays with its own seed
             and records them.
+        estimator_latency: The estimator's compute time per evaluation (the same models; planned 1 tick,
+            i.e. done within the tick it runs in): an evaluation that outlasts its 15 Hz slot skips the
+            next (``accounting.estimator_slot_misses``); the draws are recorded per trial.
         batch_trials: Trials of one (method, setting) run in lockstep in one process, their policy
             requests and estimator scores batched (``Replayer.run_trials``); 1 = one trial at a time.
             A trial's record does not depend on it beyond float rounding.
@@ -84,6 +87,7 @@ class TrialSettings:
     noise_scale: float = 1.0
     video: VideoOptions = dataclasses.field(default_factory=VideoOptions)
     latency: LatencyConfig = dataclasses.field(default_factory=LatencyConfig)
+    estimator_latency: LatencyConfig = dataclasses.field(default_factory=LatencyConfig)
     batch_trials: int = 20
     overwrite: bool = False
 
@@ -121,6 +125,8 @@ def fingerprint(cfg: TrialSettings) -> str:
         doc["noise_scale"] = float(cfg.noise_scale)
     if not cfg.latency.is_fixed:  # (absent for the fixed latency: folders written before the key still resume)
         doc["latency"] = dataclasses.asdict(cfg.latency)
+    if not cfg.estimator_latency.is_fixed:
+        doc["estimator_latency"] = dataclasses.asdict(cfg.estimator_latency)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -178,7 +184,8 @@ def _run_group(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: 
               if cfg.video.enabled and j.trial < cfg.video.trials else None for j in jobs]
     records = _WORKER["replayer"].run_trials(method, setting, [j.trial for j in jobs], seed=cfg.seed,
                                              time_limit_s=cfg.time_limit_s, delay_steps=cfg.delay_steps,
-                                             video=cfg.video, video_paths=videos, latency=cfg.latency)
+                                             video=cfg.video, video_paths=videos, latency=cfg.latency,
+                                             estimator_latency=cfg.estimator_latency)
     paths = []
     for job, record in zip(jobs, records, strict=True):
         record["fingerprint"] = digest

@@ -219,3 +219,33 @@ def test_a_dead_or_hung_wall_clock_worker_stops_the_runtime_within_one_tick():
     assert ticks_after <= 2 and acc.chunks[1].rejected  # the first tick after the death (the thread may need one)
     err, ticks_after, acc = run("hang", timeout_s=0.2)
     assert "still running after" in str(err) and 15 <= ticks_after <= 40  # 0.2 s of 10 ms ticks, plus stepping
+
+
+def test_an_estimator_that_outlasts_its_slot_costs_the_next_slot_and_scores_late():
+    """Every evaluation takes 3 ticks (planned 1; the 15 Hz slot is 2 ticks): each score counts from its
+    last tick, every second due evaluation is skipped, and an event still fires, two ticks later."""
+    class Rising:  # scores above the threshold from tick 20 on
+        def encode(self, obs):
+            return 0.0
+
+        def score(self, anchor, obs):
+            return 1.0 if round(obs.t * 30) >= 20 else 0.0
+
+    def run(latency):
+        sched = build_scheduler(SchedulerConfig(name="event", horizon=H, delay_steps=D), threshold=0.5)
+        model = None if latency is None else LatencyModel(latency, seed=0)
+        rt = Runtime(sched, ramp_policy(), Rising(), SimClock(), estimator_latency=model)
+        with world() as w:
+            return run_episode(w, rt, max_steps=40)
+
+    prompt, slow = run(None), run(LatencyConfig(kind="trace", trace=[3]))
+    assert prompt.summary["estimator_slot_misses"] == 0 and slow.summary["estimator_slot_misses"] > 3
+    # prompt: due at 5, 7, ...: above from 21 and 23 -> event at 23; slow: evaluations at 5, 9, 13, ...,
+    # 21 (counts at 23) and 25 (counts at 27) -> event at 27
+    events = {name: [c["start_tick"] for c in r.records["chunks"] if c["cause"] == "event"]
+              for name, r in (("prompt", prompt), ("slow", slow))}
+    assert events["prompt"][0] == 23 and events["slow"][0] == 27
+    # after the event's chunk arrives (tick 32), the slow one re-fires at 38 (32 counts at 34, 34 is missed)
+    assert events["slow"][1] == 38
+    scored = [t["tick"] for t in slow.records["ticks"] if t["score"] is not None]
+    assert scored[:3] == [5, 9, 13]  # the row of the tick it ran on carries the score

@@ -160,6 +160,13 @@ def test_trials_under_a_latency_model_record_their_delays(run_dir):  # noqa: F81
     base = dict(bundle_dir=str(run_dir / "bundle"), policy_dir=str(run_dir / "finetune/final"))
     assert fingerprint(TrialSettings(**base)) != fingerprint(TrialSettings(**base, latency=spikes))
 
+    # the estimator's compute time: every evaluation takes 3 ticks (its slot is 2), so slots are missed
+    slow = LatencyConfig(kind="trace", trace=[3])
+    rec = rep.run_trials("event", "dynamic_obstacle", [0], seed=3, time_limit_s=3.0, estimator_latency=slow)[0]
+    assert set(rec["estimator_latency"]["sampled"]) == {3} and rec["accounting"]["estimator_slot_misses"] > 0
+    assert rec["accounting"]["estimator_evaluations"] <= len(rec["estimator_latency"]["sampled"])
+    assert fingerprint(TrialSettings(**base)) != fingerprint(TrialSettings(**base, estimator_latency=slow))
+
 
 def test_smoothness_of_a_known_trajectory():
     t = np.arange(10) / 30.0
