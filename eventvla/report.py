@@ -28,6 +28,11 @@ class Targets:
         method: The method under test.
         baselines: ``method`` should reach the best of these in each setting of ``method_min``.
         method_min: Per setting, the full success ``method`` should reach.
+        reactive_method: The schedule that re-plans exactly when the scene changes (the oracle)...
+        reactive_reference: ...should beat this long gap...
+        reactive_settings: ...in these settings...
+        reactive_margin: ...by at least this (full success, 0..1): the policy's re-planned chunk
+            answers the perturbation (issue 26: without it no trigger can help).
         auroc_min: Held-out AUROC (post-perturbation vs static pairs) per task (``decoder/metrics.json``).
         inference_setting: Setting on which ``method``'s inferences per trial are compared...
         inference_reference: ...with this schedule's...
@@ -43,7 +48,11 @@ class Targets:
                                                           "gap45"])
     method_min: dict[str, float] = field(default_factory=lambda: {"static_obstacle": 0.7, "dynamic_obstacle": 0.6,
                                                                   "moving_target": 0.6})
-    auroc_min: float = 0.85
+    reactive_method: str = "event_oracle"
+    reactive_reference: str = "gap45"
+    reactive_settings: list[str] = field(default_factory=lambda: ["dynamic_obstacle", "moving_target"])
+    reactive_margin: float = 0.3
+    auroc_min: float = 0.9
     inference_setting: str = "static_obstacle"
     inference_reference: str = "gap45"
     inference_ratio_max: float = 1.5
@@ -164,6 +173,13 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
         text = _pct(full(method, setting))
         return text if not ci else f"{text} [{100 * ci[0]:.0f}-{100 * ci[1]:.0f}]"
 
+    for setting in targets.reactive_settings:
+        ours, ref = full(targets.reactive_method, setting), full(targets.reactive_reference, setting)
+        add(f"{targets.reactive_method} full success on {setting} >= {targets.reactive_reference}'s + "
+            f"{100 * targets.reactive_margin:.0f} points",
+            None if ours is None or ref is None else
+            f"{with_ci(targets.reactive_method, setting)} vs {with_ci(targets.reactive_reference, setting)}",
+            ours is not None and ref is not None and ours >= ref + targets.reactive_margin - 1e-9)
     for setting in targets.competence_settings:
         rate = full(targets.competence_method, setting)
         add(f"{targets.competence_method} full success on {setting} >= {_pct(targets.competence_min)}",

@@ -27,6 +27,7 @@ def _run(root: Path, event_dynamic: float = 0.65) -> Path:
                   "moving_target": _cell(0.1)},
         "event": {"static_obstacle": _cell(0.7, inferences=10.0), "dynamic_obstacle": _cell(event_dynamic),
                   "moving_target": _cell(0.6)},
+        "event_oracle": {"dynamic_obstacle": _cell(0.5), "moving_target": _cell(0.4)},
     }
     (root / "benchmark" / "results.json").write_text(json.dumps({"cells": cells}))
     (root / "decoder" / "metrics.json").write_text(json.dumps(
@@ -45,8 +46,15 @@ def test_targets_read_each_goal_from_the_run(tmp_path):
         "measured": "70 % [48-85] vs gap0 85 % [64-95]", "met": "no"}  # met on the point estimate, interval beside
     assert rows["event full success on dynamic_obstacle >= every baseline"]["met"] == "yes"
     assert rows["event full success on moving_target >= 60 %"]["met"] == "yes"
-    assert rows["estimator AUROC on moving_target >= 0.85"]["met"] == "no"
-    assert rows["estimator AUROC on pick_place >= 0.85"]["met"] == "yes"
+    assert rows["estimator AUROC on moving_target >= 0.9"]["met"] == "no"
+    assert rows["estimator AUROC on pick_place >= 0.9"]["met"] == "yes"
+    # the oracle against g = 45: +30 points on the dynamic obstacle (50 vs 20) is met, +30 on the moving
+    # target (40 vs 10) too; a point below the margin is not
+    assert rows["event_oracle full success on dynamic_obstacle >= gap45's + 30 points"]["met"] == "yes"
+    assert rows["event_oracle full success on moving_target >= gap45's + 30 points"]["measured"] == \
+        "40 % [22-61] vs 10 % [3-30]"
+    rows = {r["target"]: r for r in check_targets(tmp_path, Targets(reactive_margin=0.31))}
+    assert rows["event_oracle full success on dynamic_obstacle >= gap45's + 31 points"]["met"] == "no"
     # 10 inferences against gap45's 6: 1.67x > 1.5x
     assert rows["event inferences on static_obstacle <= 1.5x gap45's"] == {
         "target": "event inferences on static_obstacle <= 1.5x gap45's", "measured": "1.67x (10.0 vs 6.0)",

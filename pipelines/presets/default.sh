@@ -8,5 +8,7 @@ FINETUNE=(steps=600 checkpoint_every=200)
 EVENTS=(batch_size=32 "label_dims=[x,y]")  # the label on the table-plane path: docs/events.md, "Event labels"
 DECODER=(steps=2000)
 CALIBRATE=()
-BENCHMARK=(trials=40 video.enabled=true video.trials=1)  # 40 held-out trials a cell (95 % intervals about +-15 points); one video per cell
+# 40 held-out trials a cell (95 % intervals about +-15 points); one video per cell; the robustness table:
+# five methods on the two moving settings under fixed, jittered and spiking inference latency, 20 trials
+BENCHMARK=(trials=40 video.enabled=true video.trials=1 "robustness.latencies=[fixed,jitter,spikes]")
 BENCHMARK_EXPERT=(trials=40)
