@@ -1,5 +1,5 @@
 # A few minutes end to end on 2 cores: every stage runs for real on tiny sizes (CI's pipeline check).
-BASE_RECORD=(sim_preset=base_corpus episodes.static=3 image_size=64 workers=1)
+BASE_RECORD=(sim_preset=base_corpus episodes.static=3 episodes.dynamic=1 image_size=64 workers=1)
 RECORD=(episodes.static=2 episodes.dynamic=2 image_size=64 workers=1 time_limit_s=6)
 IMPORT=(use_videos=false workers=1)
 TRAIN_BASE=(steps=20 batch_size=8 checkpoint_every=10)

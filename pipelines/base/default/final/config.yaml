@@ -1,7 +1,9 @@
-dataset_dir: /root/.cache/eventvla/base/8203f17fe2998e88/dataset
-output_dir: /root/.cache/eventvla/base/8203f17fe2998e88/train
+dataset_dir: /root/.cache/eventvla/base/aa19148177b86bbd/dataset
+output_dir: /root/.cache/eventvla/base/aa19148177b86bbd/train
 init_from: ''
-episodes: static
+episodes: all
+episodes_by_task: {}
+balance_tasks: false
 heldout_episodes: 0
 steps: 10000
 batch_size: 32
@@ -17,6 +19,11 @@ cache_in_memory: true
 normalization: auto
 augment:
   shift_px: 0
+aux:
+  weight: 0.2
+  feature: observation.environment_state
+  queries: 4
+  hidden: 128
 policy:
   variant: tiny
   chunk_size: 50
