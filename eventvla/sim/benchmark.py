@@ -254,14 +254,10 @@ def robustness_table(cells: dict[str, dict[str, dict[str, dict]]], chunk_source:
             row = [method_label(m, chunk_source), kind]
             for s in settings:
                 c = by_method[m][s]
-                row += [_pct(c, "full"), _fmt(c.get("starved_ticks")), _fmt(c.get("deadline_misses")),
-                        _fmt(c.get("worst_jump"), 4)]
+                row += [_pct(c, "full"), _fmt(c.get("starved_ticks"), ".1f"), _fmt(c.get("deadline_misses"), ".1f"),
+                        _fmt(c.get("worst_jump"), ".4f")]
             rows.append(row)
     return _table(header, rows)
-
-
-def _fmt(value: float | None, digits: int = 1) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
