@@ -119,7 +119,7 @@ def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
     if "environment_state" in names:
         out[ENV_STATE] = {"dtype": "float32", "shape": (len(names["environment_state"]),),
                           "names": names["environment_state"]}
-    for stream in [*tm.cameras, *vector_streams(tm)]:
+    for stream in [*tm.cameras, *(v for v in vector_streams(tm) if v in names)]:  # (an optional one: when imported)
         out[STAMP_PREFIX + stream] = {"dtype": "float64", "shape": (1,), "names": None}
     for event in tm.events:
         out[f"event.{event}"] = {"dtype": "int8", "shape": (1,), "names": None}

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from eventvla.errors import UsageError
 from eventvla.io import rounded
 from eventvla.sim.methods import DEFAULT_METHODS, SETTINGS, STAGES, check_names, method_label
@@ -220,7 +222,8 @@ def robustness_cells(cfg: BenchmarkConfig, out: Path) -> dict[str, dict[str, dic
     """Runs (resumably) and summarises the robustness trials: ``{latency: {method: {setting: cell}}}``.
 
     A cell is :func:`success_summary`'s (``stopped`` counts the trials whose runtime stopped safely) plus
-    ``worst_jump``, the largest jump between consecutive commands in any of its trials."""
+    ``worst_jump``, the largest jump between consecutive commands in any of its trials, and
+    ``nonfinite_trials``, the trials that executed a NaN or Inf (none should)."""
     rb = cfg.robustness
     out_cells: dict[str, dict[str, dict[str, dict]]] = {}
     for kind in rb.latencies:
@@ -236,7 +239,9 @@ def robustness_cells(cfg: BenchmarkConfig, out: Path) -> dict[str, dict[str, dic
             for s in rb.settings:
                 recs = by_cell[(m, s)]
                 jumps = [r["smoothness"]["max_jump"] for r in recs if r["smoothness"]["max_jump"] is not None]
-                out_cells[kind][m][s] = {**success_summary(recs), "worst_jump": max(jumps) if jumps else None}
+                nonfinite = sum(not np.isfinite(np.asarray(r["actions"], np.float64)).all() for r in recs)
+                out_cells[kind][m][s] = {**success_summary(recs), "worst_jump": max(jumps) if jumps else None,
+                                         "nonfinite_trials": int(nonfinite)}
     return rounded(out_cells)
 
 

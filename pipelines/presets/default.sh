@@ -11,4 +11,4 @@ CALIBRATE=()
 # 40 held-out trials a cell (95 % intervals about +-15 points); one video per cell; the robustness table:
 # five methods on the two moving settings under fixed, jittered and spiking inference latency, 20 trials
 BENCHMARK=(trials=40 video.enabled=true video.trials=1 "robustness.latencies=[fixed,jitter,spikes]")
-BENCHMARK_EXPERT=(trials=40)
+BENCHMARK_EXPERT=(trials=40 "robustness.latencies=[fixed,jitter,spikes]")

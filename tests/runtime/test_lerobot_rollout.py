@@ -186,23 +186,25 @@ def test_the_event_engine_holds_after_the_runtime_stops_safely(run_dir, lerobot_
 
 
 def test_the_rollout_and_the_replay_give_the_same_run(run_dir, lerobot_policy, tmp_path):
-    """One seed, bundle and policy through ``lerobot-rollout --inference.clock=sim`` (the robot rendering
-    at 128 px and delivering the images as recorded at 64 px, the engine seeded like the trial) and
-    through ``eventvla replay``'s runner: the same chunk starts and causes, the same commands."""
+    """Two seeds, one bundle and policy through ``lerobot-rollout --inference.clock=sim`` (the robot
+    rendering at 128 px and delivering the images as recorded at 64 px, the engine seeded like the trial)
+    and through ``eventvla replay``'s runner: the same chunk starts and causes, the same commands."""
     import numpy as np
 
     from eventvla.sim.closed_loop import Replayer
 
-    seed = 1002
-    record = rollout(tmp_path / "same", lerobot_policy, [*event_args(run_dir), f"--inference.seed={seed}"],
-                     seed=seed, time_limit_s=4.0, condition="static",
-                     image_args=("--robot.world.image_size=128", "--robot.image_size=64"))
-    trial = Replayer(run_dir / "bundle", run_dir / "finetune" / "final", render_size=128).run_trials(
-        "event", "static_obstacle", [0], seed=seed, time_limit_s=4.0)[0]
-    chunks = record["accounting"]["chunks"]
-    assert len(chunks) >= 3 and [(c["start_tick"], c["cause"]) for c in chunks] == \
-        [(c["start_tick"], c["cause"]) for c in trial["chunks"]]
-    ours, theirs = np.asarray(record["outcome"]["actions"]), np.asarray(trial["actions"])
-    assert ours.shape == theirs.shape == (120, 4)
-    np.testing.assert_allclose(ours, theirs, atol=1e-5)
-    assert record["outcome"]["stages"] == trial["stages"]
+    replayer = Replayer(run_dir / "bundle", run_dir / "finetune" / "final", render_size=128)
+    for seed, condition, setting in ((1002, "static", "static_obstacle"), (1003, "dynamic", "dynamic_obstacle")):
+        record = rollout(tmp_path / f"same_{seed}", lerobot_policy, [*event_args(run_dir), f"--inference.seed={seed}"],
+                         seed=seed, time_limit_s=3.0, condition=condition,
+                         image_args=("--robot.world.image_size=128", "--robot.image_size=64"))
+        trial = replayer.run_trials("event", setting, [0], seed=seed, time_limit_s=3.0)[0]
+        chunks = record["accounting"]["chunks"]
+        assert len(chunks) >= 2 and [(c["start_tick"], c["cause"]) for c in chunks] == \
+            [(c["start_tick"], c["cause"]) for c in trial["chunks"]]
+        ours, theirs = np.asarray(record["outcome"]["actions"]), np.asarray(trial["actions"])
+        assert ours.shape == theirs.shape == (90, 4)
+        np.testing.assert_allclose(ours, theirs, atol=1e-5)
+        assert record["outcome"]["stages"] == trial["stages"]
+        assert [(p["kind"], round(p["t"], 4)) for p in record["outcome"]["perturbations"]] == \
+            [(p["kind"], round(p["t"], 4)) for p in trial["perturbations"]]

@@ -181,3 +181,4 @@ def test_the_robustness_table_runs_the_methods_under_each_latency_model(run_dir,
     md = (out / "robustness.md").read_text()
     assert "| Ours (event) | spikes |" in md and "| Event, adaptive margin | fixed |" in md
     assert cells["fixed"]["event"]["dynamic_obstacle"]["worst_jump"] is not None
+    assert all(c["dynamic_obstacle"]["nonfinite_trials"] == 0 for k in cells for c in cells[k].values())
