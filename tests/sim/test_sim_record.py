@@ -18,6 +18,7 @@ TOPICS = {
     "/teleop/command": "sensor_msgs/msg/JointState",
     "/episode/info": "std_msgs/msg/String",
     "/sim/perturbation": "std_msgs/msg/String",
+    "/sim/scene_state": "sensor_msgs/msg/JointState",
 }  # (+ /teleop/dart_offset in DART recordings)
 
 
@@ -57,6 +58,9 @@ def test_anyreader_sees_the_contract_topics_rates_and_stamps(recorded, ext):
     frames = round(duration * 30) + 1
     assert len(msgs["/camera/front/compressed"]) == len(msgs["/camera/wrist/compressed"]) == frames
     assert len(msgs["/teleop/command"]) == frames - 1
+    scene = msgs["/sim/scene_state"]  # one privileged sample per camera frame, stamped exactly on it
+    assert len(scene) == frames and [t for t, _ in scene] == [t for t, _ in msgs["/camera/front/compressed"]]
+    assert list(scene[0][1].name) == ["cube_x", "cube_y", "cube_z", "plate_x", "plate_y", "obstacle_x", "obstacle_y"]
     assert len(msgs["/joint_states"]) == round(duration * 100) + 1
     for topic, hz in [("/camera/front/compressed", 30), ("/joint_states", 100), ("/teleop/command", 30)]:
         log = np.array([t for t, _ in msgs[topic]])
