@@ -30,6 +30,10 @@ def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_pat
     results = json.loads((run / "benchmark" / "results.json").read_text())
     assert set(results["cells"]) == {"sync", "gap5", "event", "event_featdist"} and results["chunk_source"] == "policy"
     assert results["cells"]["event_featdist"]["dynamic_obstacle"]["detection"] is not None
+    # the robustness table of the preset: the event scheduler with and without the adaptive margin, spikes
+    robust = results["robustness"]["cells"]["spikes"]
+    assert set(robust) == {"event", "event_adaptive"} and robust["event"]["dynamic_obstacle"]["nonfinite_trials"] == 0
+    assert "| Event, adaptive margin | spikes |" in (run / "benchmark" / "robustness.md").read_text()
     expert = json.loads((run / "benchmark_expert" / "results.json").read_text())
     assert expert["chunk_source"] == "expert" and set(expert["cells"]) == {"gap45", "event_featdist", "event_oracle"}
     assert "with the expert's chunks" in report

@@ -185,6 +185,7 @@ def test_the_event_engine_holds_after_the_runtime_stops_safely(run_dir, lerobot_
     assert written["summary"]["ticks"] < 40  # the runtime ticked until it stopped, then the engine held alone
 
 
+@pytest.mark.slow  # two lerobot-rollout episodes (40 s): make test-slow
 def test_the_rollout_and_the_replay_give_the_same_run(run_dir, lerobot_policy, tmp_path):
     """Two seeds, one bundle and policy through ``lerobot-rollout --inference.clock=sim`` (the robot
     rendering at 128 px and delivering the images as recorded at 64 px, the engine seeded like the trial)

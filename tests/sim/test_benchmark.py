@@ -158,6 +158,7 @@ def test_execution_horizon_plot_picks_a_trial_where_the_method_met_a_perturbatio
     assert _telling_trial(cells, cfg) == 1  # no event anywhere: the first perturbed trial
 
 
+@pytest.mark.slow  # 30 s; the smoke pipeline runs a one-trial robustness table in the fast suite
 def test_the_robustness_table_runs_the_methods_under_each_latency_model(run_dir, tmp_path):  # noqa: F811
     from eventvla.runtime.latency import LatencyConfig
     from eventvla.sim.benchmark import RobustnessSettings
