@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -335,7 +336,9 @@ def train(cfg: TrainConfig) -> Path:
             seen.update(int(e) for e in raw["episode_index"].tolist())
             batch = handle.preprocess(augment(batch_for_policy(raw, handle.cameras), handle.cameras))
             with accelerator.accumulate(model):
-                with adapter.projector_outputs(policy, keep_grad=True) as captured:
+                # the vision tokens are kept (with their graph) only for the auxiliary loss
+                capture = adapter.projector_outputs(policy, keep_grad=True) if aux is not None else nullcontext([])
+                with capture as captured:
                     loss, _ = model(batch)
                 if aux is not None:
                     feats = adapter.camera_features(captured, n_cams, len(raw["episode_index"]))
