@@ -232,8 +232,12 @@ class Runtime:
             _job, rec, _obs = self._job
             self._job = None
             self.accounting.reject(rec, tick, problem)
-            self.accounting.stopped = f"tick {tick}: {problem}"
-            raise RuntimeStopped(self.accounting.stopped)
+            self._stop(f"tick {tick}: {problem}")
+
+    def _stop(self, reason: str) -> None:
+        """The one way the runtime stops: the reason goes into the accounting, then RuntimeStopped."""
+        self.accounting.stopped = reason
+        raise RuntimeStopped(reason)
 
     @property
     def anchor(self) -> Any:
@@ -294,8 +298,7 @@ class Runtime:
             job = self.clock.submit(lambda: self.policy_fn(request), sched.delay_steps)
         except RuntimeError as err:  # a wall clock whose worker is gone: nothing can run any more
             self.accounting.reject(rec, tick, str(err))
-            self.accounting.stopped = f"tick {tick}: {err}"
-            raise RuntimeStopped(self.accounting.stopped) from err
+            self._stop(f"tick {tick}: {err}")
         self._job = (job, rec, observation)
 
     def _checked(self, job: Job) -> tuple[np.ndarray, Any]:
@@ -319,9 +322,7 @@ class Runtime:
             self.accounting.reject(rec, tick, f"{type(err).__name__}: {err}")
             self._failures += 1
             if self._failures >= self.max_failures:
-                self.accounting.stopped = (f"{self._failures} inferences in a row rejected, the last at tick {tick}: "
-                                           f"{rec.rejected}")
-                raise RuntimeStopped(self.accounting.stopped) from err
+                self._stop(f"{self._failures} inferences in a row rejected, the last at tick {tick}: {rec.rejected}")
             return None
         self._failures, self._action_dim = 0, actions.shape[1]
         elapsed = tick - rec.start_tick
@@ -342,20 +343,24 @@ class Runtime:
         self.clock.close()
 
 
+def _observed(observation: Any, name: str) -> Any:
+    """``observation.<name>`` or ``observation[name]`` (a dict observation), else None."""
+    value = getattr(observation, name, None)
+    if value is None and isinstance(observation, dict):
+        value = observation.get(name)
+    return value
+
+
 def frame_age_of(observation: Any) -> float | None:
     """How old the observation's camera frames are (s): its ``image_age_s`` (attribute or dict key), or
     None when it does not say."""
-    age = getattr(observation, "image_age_s", None)
-    if age is None and isinstance(observation, dict):
-        age = observation.get("image_age_s")
+    age = _observed(observation, "image_age_s")
     return None if age is None else float(age)
 
 
 def setpoint_of(observation: Any) -> np.ndarray:
     """The command the robot is executing (``observation.setpoint`` or ``observation["setpoint"]``)."""
-    setpoint = getattr(observation, "setpoint", None)
-    if setpoint is None and isinstance(observation, dict):
-        setpoint = observation.get("setpoint")
+    setpoint = _observed(observation, "setpoint")
     if setpoint is None:
         raise ValueError("the robot must hold before the first chunk arrives, but the observation has no "
                          "'setpoint' (the command it is executing); pass hold_fn= to Runtime/Controller. "

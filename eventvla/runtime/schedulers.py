@@ -171,17 +171,14 @@ class ChunkScheduler:
         if self.adaptive_margin:
             self._delays.append(int(ticks))
             del self._delays[:-self.margin_window]
+            # once per arrival, not on every tick that asks for the gap
+            self.delay_estimate = int(np.ceil(np.percentile(self._delays, self.margin_percentile) - 1e-9))
 
     def forget_delays(self) -> None:
         """Drops the measured delays (a new episode plans with d again)."""
         self._delays: list[int] = []
-
-    @property
-    def delay_estimate(self) -> int:
-        """d_est: the measured delays' percentile (adaptive margin), else the planned d."""
-        if not self.adaptive_margin or not self._delays:
-            return self.delay_steps
-        return int(np.ceil(np.percentile(self._delays, self.margin_percentile) - 1e-9))
+        #: d_est: the measured delays' percentile (adaptive margin), else the planned d.
+        self.delay_estimate = self.delay_steps
 
     @property
     def planned_gap(self) -> int:

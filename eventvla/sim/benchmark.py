@@ -205,6 +205,14 @@ def _jobs(cfg: BenchmarkConfig) -> Iterator[TrialJob]:
                 yield TrialJob(method, setting, trial)
 
 
+def _by_cell(records: list[dict]) -> dict[tuple[str, str], list[dict]]:
+    """Trial records grouped by (method, setting), in their order."""
+    out: dict[tuple[str, str], list[dict]] = {}
+    for rec in records:
+        out.setdefault((rec["method"], rec["setting"]), []).append(rec)
+    return out
+
+
 def _telling_trial(by_cell: dict[tuple[str, str], list[dict]], cfg: BenchmarkConfig) -> int:
     """The first trial of ``horizon_setting`` with a perturbation and an event (event methods first)."""
     order = [m for m in ("event", "event_oracle") if m in cfg.methods] + list(cfg.methods)
@@ -229,10 +237,7 @@ def robustness_cells(cfg: BenchmarkConfig, out: Path) -> dict[str, dict[str, dic
     for kind in rb.latencies:
         sub = dataclasses.replace(cfg, latency=dataclasses.replace(cfg.latency, kind=kind))
         jobs = [TrialJob(m, s, t) for s in rb.settings for m in rb.methods for t in range(rb.trials)]
-        records = run_jobs(sub, out / "robustness" / kind, jobs, workers=cfg.workers)
-        by_cell: dict[tuple[str, str], list[dict]] = {}
-        for rec in records:
-            by_cell.setdefault((rec["method"], rec["setting"]), []).append(rec)
+        by_cell = _by_cell(run_jobs(sub, out / "robustness" / kind, jobs, workers=cfg.workers))
         out_cells[kind] = {}
         for m in rb.methods:
             out_cells[kind][m] = {}
@@ -300,9 +305,7 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     jobs = list(_jobs(cfg))
     records = run_jobs(cfg, out, jobs, workers=cfg.workers)
     wall_s = time.perf_counter() - start
-    by_cell: dict[tuple[str, str], list[dict]] = {}
-    for rec in records:
-        by_cell.setdefault((rec["method"], rec["setting"]), []).append(rec)
+    by_cell = _by_cell(records)
     cells = {m: {s: success_summary(by_cell[(m, s)]) for s in cfg.settings} for m in cfg.methods}
     results = rounded({"format": RESULTS_FORMAT, "chunk_source": cfg.chunk_source,
                        "methods": list(cfg.methods), "settings": list(cfg.settings),
