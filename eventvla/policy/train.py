@@ -112,6 +112,9 @@ class TrainConfig:
             LoRA adapter per task of the dataset, each trained by this loop on that task's episodes
             alone (``<output_dir>/tasks/<task>/``) and combined into one checkpoint of peft named
             adapters (:func:`finetune`), so that one task's fine-tune cannot trade another's away.
+        gradient_checkpointing: Recompute the VLM's, the expert's and SigLIP's activations in the backward
+            pass instead of keeping them (lerobot's ``gradient_checkpointing_enable``): less activation
+            memory for about a third more compute, what fits the stock pi05 on a small machine.
         aux: Privileged auxiliary supervision (off by default): regress ``aux.feature`` (the sim's
             scene state) from the vision tokens through a head outside the policy; off, with a
             message, when the dataset has no such feature (:mod:`eventvla.policy.auxiliary`).
@@ -137,6 +140,7 @@ class TrainConfig:
     cache_in_memory: bool = True
     normalization: str = "auto"
     augment: AugmentSettings = field(default_factory=AugmentSettings)
+    gradient_checkpointing: bool = False
     aux: AuxSettings = field(default_factory=AuxSettings)
     adapters: str = "shared"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
@@ -278,6 +282,8 @@ def train(cfg: TrainConfig) -> Path:
         handle.attach_lora(cfg.lora.r, cfg.lora.alpha, cfg.lora.dropout,
                            cfg.lora.target_modules or adapter.DEFAULT_LORA_TARGETS)
     policy = handle.policy
+    if cfg.gradient_checkpointing:
+        policy.model.gradient_checkpointing_enable()
     policy.train()
     try:
         aux, aux_off = build_auxiliary(cfg.aux, dataset, handle.feature_shape, seed=cfg.seed)

@@ -50,7 +50,7 @@ class VariantSpec:
     """Every size the adapter must swap in before lerobot builds a PI05Policy.
 
     Attributes:
-        name: ``tiny`` or ``pi05``.
+        name: ``tiny``, ``small``, ``pi05`` or ``pi05_shallow``.
         vlm: The PaliGemma language model (lerobot's ``paligemma_variant`` slot).
         expert: The action expert (lerobot's ``action_expert_variant`` slot).
         vision: The SigLIP vision tower.
@@ -112,6 +112,16 @@ VARIANTS: dict[str, VariantSpec] = {
         vision=VisionSizes(hidden_size=1152, intermediate_size=4304, num_hidden_layers=27, num_attention_heads=16),
         vocab_size=257_152,
         stock=True,
+    ),
+    # The stock widths, vocabulary and tokenizer length with 2 of the 18 gemma layers (VLM and expert) and
+    # 3 of SigLIP's 27: every tensor shape of pi05, at a depth whose training and labelling stages finish
+    # on 2 CPU cores (pipelines/fullsize_cpu.sh; 1.6 B parameters, 1.05 B of them the embedding and lm_head).
+    "pi05_shallow": VariantSpec(
+        name="pi05_shallow",
+        vlm=GemmaSizes(width=2048, depth=2, mlp_dim=16_384, head_dim=256),
+        expert=GemmaSizes(width=1024, depth=2, mlp_dim=4096, head_dim=256),
+        vision=VisionSizes(hidden_size=1152, intermediate_size=4304, num_hidden_layers=3, num_attention_heads=16),
+        vocab_size=257_152,
     ),
 }
 

@@ -261,3 +261,35 @@ def test_resume_refuses_a_run_of_another_config_naming_the_key(dataset, tmp_path
     train(load_config("train_base", TrainConfig, [*args, "max_steps_per_run=2"]))
     with pytest.raises(TrainError, match=r"another config .*optim.lr|another config .*optim"):
         train(load_config("train_base", TrainConfig, [*args, "optim.lr=0.5"]))
+
+
+def test_gradient_checkpointing_trains_the_same_steps(dataset, tmp_path):
+    # Recomputing activations in the backward pass changes memory, not the maths: the same losses.
+    losses = {}
+    for on in ("false", "true"):
+        run = tmp_path / f"gc_{on}"
+        train(load_config("train_base", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"output_dir={run}",
+                                                      "steps=3", "checkpoint_every=3", f"gradient_checkpointing={on}"]))
+        losses[on] = [m["loss"] for m in _metrics(run)]
+    assert len(losses["true"]) == 3
+    assert losses["true"] == pytest.approx(losses["false"], rel=1e-4)
+
+
+def test_pi05_shallow_keeps_every_stock_width_and_only_drops_layers():
+    from policy_helpers import FEATURES
+
+    from eventvla.policy.adapter import build_policy
+    from eventvla.policy.variants import PolicyConfig, get_variant
+
+    stock, shallow = get_variant("pi05"), get_variant("pi05_shallow")
+    for part in ("vlm", "expert", "vision"):
+        a, b = getattr(stock, part).__dict__, getattr(shallow, part).__dict__
+        changed = {k for k in a if a[k] != b[k]}
+        assert changed == ({"num_hidden_layers"} if part == "vision" else {"depth"})
+    assert shallow.vocab_size == stock.vocab_size
+    full = build_policy(PolicyConfig(variant="pi05", image_size=224), FEATURES, device="meta")
+    small = build_policy(PolicyConfig(variant="pi05_shallow", image_size=224), FEATURES, device="meta")
+    full_shapes = {tuple(p.shape) for p in full.policy.parameters()}
+    assert {tuple(p.shape) for p in small.policy.parameters()} <= full_shapes  # no new tensor shape
+    assert small.feature_shape == full.feature_shape == (2, 256, 2048)
+    assert small.num_parameters() < 0.45 * full.num_parameters()  # 1.6 B: the embedding and lm_head stay

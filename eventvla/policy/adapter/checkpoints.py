@@ -28,7 +28,7 @@ from eventvla.keys import image_keys
 from eventvla.policy.adapter.batches import _as_tensor_stats, stats_from_json, stats_to_json
 from eventvla.policy.adapter.handle import PolicyHandle
 from eventvla.policy.adapter.lora import BASE_SUBDIR, load_lora, load_named_adapter, save_lora
-from eventvla.policy.adapter.sizes import _construct, _lerobot_config, _resolve_device
+from eventvla.policy.adapter.sizes import _construct, _lerobot_config, _resolve_device, load_weights
 from eventvla.policy.tokenizer import shipped_tokenizer_dir
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
 
@@ -58,8 +58,9 @@ def build_policy(pcfg: PolicyConfig, features: dict[str, Any], stats: dict | Non
     meta_device = device == "meta"
     config = _lerobot_config(spec, pcfg, features, "cpu" if meta_device else device or _resolve_device(pcfg.device))
     torch.manual_seed(seed)
-    policy = _construct(spec, config, meta=meta_device)
-    if pcfg.pretrained_dir and not meta_device:
+    pretrained = bool(pcfg.pretrained_dir) and not meta_device
+    policy = _construct(spec, config, meta=meta_device, empty=pretrained)  # loaded weights need no init
+    if pretrained:
         _load_pretrained_pi05(policy, Path(pcfg.pretrained_dir))
     tokenizer = Path(pcfg.tokenizer_dir) if pcfg.tokenizer_dir else None
     if tokenizer is None and not spec.stock:  # the CPU-sized variants share the shipped tokenizer
@@ -93,10 +94,11 @@ def _load_pretrained_pi05(policy: PI05Policy, directory: Path) -> None:
                                     "pi05 checkpoint, e.g. lerobot/pi05_base downloaded beforehand)")
     fixed = policy._fix_pytorch_state_dict_keys(load_file(str(path)), policy.config)
     state = {k if k.startswith("model.") else f"model.{k}": v for k, v in fixed.items()}
-    missing, unexpected = policy.load_state_dict(state, strict=False)
-    if missing:
-        raise PolicyCheckpointError(f"{path}: {len(missing)} weights missing for the pi05 variant, e.g. {missing[:3]}")
-    del unexpected  # stock checkpoints carry e.g. the unused lm_head; ignored as lerobot does
+    del fixed
+    try:  # unexpected keys (e.g. the unused lm_head of stock checkpoints) are ignored, as lerobot does
+        load_weights(policy, state, str(path))
+    except InputError as err:
+        raise PolicyCheckpointError(str(err)) from err
 
 
 def save_policy(handle: PolicyHandle, out_dir: Path | str, extra: dict | None = None) -> Path:
@@ -175,7 +177,7 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
     Raises:
         PolicyCheckpointError: not an eventvla checkpoint, another variant, or weights that do not fit.
     """
-    from safetensors.torch import load_model
+    from safetensors.torch import load_file
 
     root = resolve_checkpoint(checkpoint_dir)
     meta = read_metadata(root)
@@ -212,12 +214,15 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
     spec = VariantSpec.from_dict(meta["sizes"])
     config = PI05Config.from_pretrained(str(root))
     config.device = _resolve_device(device or pcfg.device)
-    policy = _construct(spec, config)
+    policy = _construct(spec, config, empty=True)
+    weights = root / "model.safetensors"
     try:
-        load_model(policy, str(root / "model.safetensors"), strict=True, device=config.device)
-    except RuntimeError as err:
-        raise PolicyCheckpointError(f"{root}/model.safetensors does not fit variant {spec.name!r} "
-                                    f"(sizes {spec.vlm}): {str(err)[:400]}") from err
+        unexpected = load_weights(policy, load_file(str(weights), device=str(config.device)), str(weights))
+    except InputError as err:
+        raise PolicyCheckpointError(f"{weights} does not fit variant {spec.name!r} (sizes {spec.vlm}): {err}") from err
+    if unexpected:
+        raise PolicyCheckpointError(f"{weights} does not fit variant {spec.name!r} (sizes {spec.vlm}): "
+                                    f"{len(unexpected)} weights it does not have, e.g. {unexpected[:3]}")
     policy.eval()
     return PolicyHandle(policy, spec, pcfg, stats, tokenizer, meta)
 
