@@ -223,7 +223,7 @@ def gpu_pi05(args) -> None:
         with tqdm(total=anchors, unit="anchor", desc=f"pi05 bs={bs}") as bar:
             for g, info in enumerate(infos):
                 with writer.group(g, []) as gw:
-                    _label_one(policy, dataset, ranges, info, cfg, passes, gw, bar, None)
+                    _label_one(policy, dataset, ranges, info, cfg, passes, gw, bar, None, dims=None)
         sync()
         fast = time.perf_counter() - t
         run = {"batch": bs, "anchors": anchors, "baseline_s": base, "fast_s": fast,

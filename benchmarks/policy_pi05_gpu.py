@@ -6,6 +6,7 @@ tokenizer and padded to pi05's 200 tokens, which is what the latency depends on)
 Usage:
     python benchmarks/policy_pi05_gpu.py                       # needs CUDA; prints JSON
     python benchmarks/policy_pi05_gpu.py --variant tiny --device cpu --runs 2   # smoke test on a CPU
+    python benchmarks/policy_pi05_gpu.py --lora-steps 5 --lora-batch 8           # and LoRA steps/s
 """
 
 import argparse
@@ -56,6 +57,9 @@ def main() -> None:
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--camera-px", type=int, default=224, help="camera image size fed to the policy")
+    ap.add_argument("--lora-steps", type=int, default=0,
+                    help="also time this many LoRA training steps (default targets, AdamW, bf16 autocast on CUDA)")
+    ap.add_argument("--lora-batch", type=int, default=8)
     args = ap.parse_args()
     import torch
 
@@ -107,9 +111,43 @@ def main() -> None:
             stat = _timed(lambda x=images: encoder(x), sync, args.runs)
             stat["frames_per_s"] = b / (stat["median_ms"] / 1e3)
             result[f"vision_features_b{b}"] = stat
+    if args.lora_steps:
+        result["lora_train"] = _lora_steps(policy, frames, args, cuda, sync)
     if cuda:
         result["max_memory_gib"] = round(torch.cuda.max_memory_allocated() / 2**30, 2)
     print(json.dumps(result, indent=2))
+
+
+def _lora_steps(policy, frames, args, cuda: bool, sync) -> dict:
+    """Steps/s of LoRA fine-tuning (the finetune defaults: r 16, alpha 32, the default targets) at
+    ``--lora-batch``, forward + backward + AdamW, gradient checkpointing on, on random frames."""
+    import torch
+
+    policy.attach_lora(16, 32)
+    policy.policy.model.gradient_checkpointing_enable()
+    policy.policy.train()
+    params = [p for p in policy.policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=1e-5)
+    g = torch.Generator().manual_seed(1)
+    raw = []
+    for f in frames(args.lora_batch):
+        f["action"] = torch.rand(policy.chunk_size, 4, generator=g) * 2 - 1
+        f["action_is_pad"] = torch.zeros(policy.chunk_size, dtype=torch.bool)
+        raw.append(f)
+    batch = policy.preprocess(torch.utils.data.default_collate(raw))
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if cuda else torch.autocast("cpu", enabled=False)
+
+    def step():
+        with autocast:
+            loss, _ = policy.policy(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    stat = _timed(step, sync, args.lora_steps, warmup=1)
+    stat.update(batch=args.lora_batch, steps_per_s=1e3 / stat["median_ms"],
+                trainable_parameters=sum(p.numel() for p in params))
+    return stat
 
 
 if __name__ == "__main__":
