@@ -18,6 +18,7 @@ import torch
 
 from eventvla.policy.adapter import (
     LEROBOT_POLICY_TYPE,
+    PolicyCheckpointError,
     export_lerobot_checkpoint,
     handle_for_lerobot_policy,
     load_policy,
@@ -108,6 +109,25 @@ def test_lerobot_loads_the_exported_policy_with_its_sizes_and_weights(run_dir, l
     a = handle.predict_chunk(handle.make_batch([frame]), handle.flow_noise([5]))
     b = reference.predict_chunk(reference.make_batch([frame]), reference.flow_noise([5]))
     assert torch.equal(a.actions, b.actions) and torch.equal(a.features, b.features)
+
+
+def test_lerobot_refuses_an_exported_policy_with_a_weight_missing(lerobot_policy, tmp_path):
+    # lerobot's loader skips the random init for this type (every weight is loaded right after), so a
+    # missing weight must fail, naming the file, instead of leaving uninitialised memory in the policy.
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
+    from safetensors.torch import load_file, save_file
+
+    import eventvla.lerobot_plugin  # noqa: F401
+
+    broken = tmp_path / "broken"
+    shutil.copytree(lerobot_policy, broken)
+    state = load_file(str(broken / "model.safetensors"))
+    dropped = sorted(state)[0]
+    save_file({k: v for k, v in state.items() if k != dropped}, str(broken / "model.safetensors"))
+    config = PreTrainedConfig.from_pretrained(str(broken))
+    with pytest.raises(PolicyCheckpointError, match=r"model\.safetensors: 1 weights missing"):
+        get_policy_class(config.type).from_pretrained(str(broken), config=config)
 
 
 def test_event_engine_runs_an_episode_and_writes_outcome_and_accounting(run_dir, lerobot_policy, tmp_path):

@@ -18,6 +18,7 @@ from typing import Any
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05 import PI05Config, PI05Policy
 
+from eventvla.errors import InputError
 from eventvla.policy.adapter.batches import stats_from_json
 from eventvla.policy.adapter.checkpoints import (
     STATS_FILE,
@@ -29,7 +30,7 @@ from eventvla.policy.adapter.checkpoints import (
     save_policy,
 )
 from eventvla.policy.adapter.handle import PolicyHandle
-from eventvla.policy.adapter.sizes import _variant_swap
+from eventvla.policy.adapter.sizes import _variant_swap, load_weights
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
 
 #: The policy type under which lerobot's tools (``lerobot-rollout``, ``lerobot-eval``) load an eventvla
@@ -59,10 +60,41 @@ class EventvlaPI05Policy(PI05Policy):
 
     config_class = EventvlaPI05Config
     name = LEROBOT_POLICY_TYPE
+    # An export is a native lerobot state dict (PI05Policy.save_pretrained): lerobot's base loader, not
+    # pi05's openpi converter, which reports a weight it could not load and goes on with random ones.
+    use_native_pretrained_loader = True
 
     def __init__(self, config: EventvlaPI05Config, **kwargs: Any):
         with _variant_swap(config.variant_spec()):
             super().__init__(config, **kwargs)
+
+    @classmethod
+    def from_pretrained(cls, *args: Any, **kwargs: Any) -> EventvlaPI05Policy:
+        """lerobot's loader, without the random initialisation of weights that are all loaded right after
+        (strictly, :meth:`_load_checkpoint`): at the stock sizes on a CPU that initialisation is most of
+        a 4-minute build."""
+        from transformers.initialization import no_init_weights
+
+        with no_init_weights():
+            return super().from_pretrained(*args, **kwargs)
+
+    @classmethod
+    def _load_checkpoint(cls, model: Any, checkpoint: Any, map_location: str, strict: bool) -> Any:
+        """Every weight from the checkpoint's file, by assignment (never resident twice: a float32 stock
+        pi05 is 16.5 GB) and strictly whatever ``strict`` says, since nothing was initialised."""
+        from lerobot.policies.pretrained import resolve_safetensors_device
+        from safetensors.torch import load_file
+
+        if len(checkpoint.files) != 1:  # not an eventvla export: lerobot's own streaming, strictly
+            return super()._load_checkpoint(model, checkpoint, map_location, True)
+        path = str(checkpoint.files[0])
+        try:
+            unexpected = load_weights(model, load_file(path, device=resolve_safetensors_device(map_location)), path)
+        except InputError as err:
+            raise PolicyCheckpointError(str(err)) from err
+        if unexpected:
+            raise PolicyCheckpointError(f"{path}: {len(unexpected)} weights the policy does not have, e.g. {unexpected[:3]}")
+        return model
 
 
 def export_lerobot_checkpoint(checkpoint_dir: Path | str, out_dir: Path | str, task: str | None = None) -> Path:
