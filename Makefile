@@ -8,7 +8,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MALLOC_TRIM_THRESHOLD_ := 1073741824
 export MALLOC_MMAP_THRESHOLD_ := 1073741824
 
-.PHONY: env test test-slow lint docs demo lock clean-env
+.PHONY: env test test-slow lint docs demo fullsize-cpu lock clean-env
 
 env:
 	@tools/bootstrap.sh
@@ -34,6 +34,10 @@ docs: env
 ## The embedded pipeline on the default preset (see pipelines/README.md).
 demo: env
 	pipelines/embedded.sh default
+
+## The stock pi05 at full size on this CPU, end to end with random weights (about an hour, 18 GB; docs/fullsize.md).
+fullsize-cpu: env
+	pipelines/fullsize_cpu.sh runs/fullsize-cpu
 
 ## Re-resolve requirements.lock from pyproject.toml (needs network; commit the result).
 lock:

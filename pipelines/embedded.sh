@@ -16,27 +16,8 @@ RUN=${2:-runs/$PRESET}
 [[ -f pipelines/presets/$PRESET.sh ]] || { echo "unknown preset '$PRESET' (pipelines/presets/*.sh)" >&2; exit 2; }
 # shellcheck source=/dev/null
 source "pipelines/presets/$PRESET.sh"
-EV=${EVENTVLA:-.venv/bin/eventvla}
-export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
-# glibc keeps freed memory instead of returning it (fresh page faults are slow on small VMs), and
-# torch gets one thread per core unless told otherwise (oversubscribed threads spin and crawl).
-export MALLOC_TRIM_THRESHOLD_=${MALLOC_TRIM_THRESHOLD_:-1073741824} MALLOC_MMAP_THRESHOLD_=${MALLOC_MMAP_THRESHOLD_:-1073741824}
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(nproc)}
-mkdir -p "$RUN/logs"
-TIMINGS="$RUN/timings.tsv"
-
-# stage NAME MARKER CMD...: runs CMD unless MARKER exists; logs to $RUN/logs/NAME.log, times to timings.tsv.
-stage() {
-  local name=$1 marker=$2; shift 2
-  if [[ -e "$marker" ]]; then
-    echo "[$name] done already ($marker)"
-    return
-  fi
-  echo "[$name] $*"
-  local start=$SECONDS
-  "$@" 2>&1 | tee "$RUN/logs/$name.log"
-  printf '%s\t%d\n' "$name" $((SECONDS - start)) >> "$TIMINGS"
-}
+# shellcheck source=pipelines/lib.sh
+source pipelines/lib.sh
 
 # --- the base policy (shipped, or built once per machine and cached by its configs' hash) ---------
 # pipelines/base/<preset>/ may ship a base built by these same configs (provenance.json says by which

@@ -6,6 +6,8 @@ import os
 import subprocess
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ("base-record", "base-import", "train-base", "record", "import", "finetune", "build-events",
           "train-decoder", "calibrate", "export", "benchmark", "benchmark-expert")
@@ -48,3 +50,28 @@ def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_pat
     for stage in STAGES:
         assert f"[{stage}] done already" in again.stdout
     assert (run / "timings.tsv").read_text().count("\n") == len(STAGES)  # nothing ran twice
+
+
+FULLSIZE_STAGES = ("record", "import", "base-pi05", "finetune-pi05", "base-shallow", "finetune", "build-events",
+                   "events-literal", "events-check", "train-decoder", "calibrate", "export", "bundle-cpu",
+                   "lerobot-policy", "rollout", "replay")
+
+
+@pytest.mark.slow
+def test_fullsize_pipeline_runs_every_stage_at_tiny_size(tmp_path):
+    # pipelines/fullsize_cpu.sh with both variants tiny (about 3 minutes): every stage, its arguments and
+    # its report, which the full-size run (an hour) would otherwise be the first to exercise.
+    run = tmp_path / "run"
+    env = {**os.environ, "FULLSIZE_VARIANTS": "tiny tiny", "EVENTVLA": str(REPO / ".venv/bin/eventvla")}
+    res = subprocess.run([REPO / "pipelines/fullsize_cpu.sh", run], capture_output=True, text=True, env=env,
+                         timeout=1500)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    rows = [line.split("\t") for line in (run / "timings.tsv").read_text().splitlines()]
+    assert [r[0] for r in rows] == list(FULLSIZE_STAGES)
+    assert all(len(r) == 3 and int(r[2]) > 0 for r in rows)  # seconds and peak RSS of every stage
+    doc = json.loads((run / "fullsize.json").read_text())
+    assert doc["events_check"]["equal"] and doc["base_pi05"]["feature_hook"]["equal"]
+    assert doc["bundle"]["estimator_hz"] > 0 and doc["bundle"]["bundle_bytes"] > 0
+    assert json.loads((run / "rollout" / "rollout.json").read_text())["outcome"]["ticks"] > 0
+    assert json.loads((run / "replay" / "summary.json").read_text())["per_trial"][0]["inferences"] >= 1
+    assert "| finetune-pi05 |" in (run / "fullsize.md").read_text()

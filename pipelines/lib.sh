@@ -1,0 +1,31 @@
+# Shared by the pipelines: the environment every stage runs in, and stage(), which skips a stage whose
+# completion marker exists, logs it to $RUN/logs/NAME.log and appends its wall seconds and peak resident
+# memory (MiB, the largest process of the stage, GNU time's %M) to $RUN/timings.tsv.
+# Sourced after RUN is set.
+EV=${EVENTVLA:-.venv/bin/eventvla}
+export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 MUJOCO_GL=${MUJOCO_GL:-egl}
+# glibc keeps freed memory instead of returning it (fresh page faults are slow on small VMs), and
+# torch gets one thread per core unless told otherwise (oversubscribed threads spin and crawl).
+export MALLOC_TRIM_THRESHOLD_=${MALLOC_TRIM_THRESHOLD_:-1073741824} MALLOC_MMAP_THRESHOLD_=${MALLOC_MMAP_THRESHOLD_:-1073741824}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$(nproc)}
+mkdir -p "$RUN/logs"
+TIMINGS="$RUN/timings.tsv"
+
+# stage NAME MARKER CMD...: runs CMD unless MARKER exists.
+stage() {
+  local name=$1 marker=$2; shift 2
+  if [[ -e "$marker" ]]; then
+    echo "[$name] done already ($marker)"
+    return
+  fi
+  echo "[$name] $*"
+  local start=$SECONDS rss="$RUN/logs/$name.rss"
+  if [[ -x /usr/bin/time ]]; then
+    /usr/bin/time -q -f %M -o "$rss" "$@" 2>&1 | tee "$RUN/logs/$name.log"
+  else
+    "$@" 2>&1 | tee "$RUN/logs/$name.log"
+  fi
+  local kib
+  kib=$(tail -n 1 "$rss" 2>/dev/null || true)
+  printf '%s\t%d\t%s\n' "$name" $((SECONDS - start)) "$( [[ $kib =~ ^[0-9]+$ ]] && echo $((kib / 1024)) )" >> "$TIMINGS"
+}
