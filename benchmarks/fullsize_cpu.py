@@ -11,6 +11,10 @@ existing one is loaded instead of rebuilt). Writes ``OUT/base.json``.
 ``compare-events``: the fast build-events output against the literal Algorithm 1's on the episodes
 the literal one labelled: the same pairs, scores and per-frame features (tolerances of the tests).
 
+``activations``: the bytes autograd keeps for the backward pass of one LoRA fine-tuning sample (a
+saved-tensors hook over one training forward at batch 1), with and without gradient checkpointing, on
+a checkpoint (e.g. the pi05_shallow base): the measured half of the planning table's activation row.
+
 ``report``: ``RUN/fullsize.md``, the run's stage table (seconds, peak RSS) and the measured sizes.
 
 ``bundle``: loads ``BUNDLE/estimator.pt`` with ``torch.jit.load`` (no eventvla import on that path)
@@ -187,6 +191,48 @@ def compare_events(args: argparse.Namespace) -> dict:
     return result
 
 
+def activations(args: argparse.Namespace) -> dict:
+    import torch
+
+    from eventvla.policy.adapter import load_policy
+
+    handle = load_policy(args.checkpoint, device="cpu")
+    handle.attach_lora(16, 32)
+    info = json.loads((Path(args.dataset) / "meta" / "info.json").read_text())
+    h, w = info["features"][handle.cameras[0]]["shape"][:2]
+    g = torch.Generator().manual_seed(0)
+    raw = {**{c: torch.rand(1, 3, h, w, generator=g) for c in handle.cameras},
+           "observation.state": torch.rand(1, handle.state_dim, generator=g),
+           "action": torch.rand(1, handle.chunk_size, handle.action_dim, generator=g),
+           "action_is_pad": torch.zeros(1, handle.chunk_size, dtype=torch.bool),
+           "task": ["pick up the red cube and place it on the plate"]}
+    batch = handle.preprocess(raw)
+    result = {"checkpoint": str(args.checkpoint), "variant": handle.variant, "dtype": "float32", "batch": 1,
+              "gemma_layers": handle.spec.vlm.depth}
+    handle.policy.train()
+    weights = {t.untyped_storage().data_ptr() for t in [*handle.policy.parameters(), *handle.policy.buffers()]}
+    for checkpointing in (False, True):
+        if checkpointing:
+            handle.policy.model.gradient_checkpointing_enable()
+        seen: dict[int, int] = {}
+
+        def pack(t: torch.Tensor, seen: dict[int, int] = seen) -> torch.Tensor:
+            ptr = t.untyped_storage().data_ptr()
+            if ptr not in weights:  # the weights are saved for the backward too, but they are not activations
+                seen[ptr] = t.untyped_storage().nbytes()
+            return t
+
+        t0 = time.perf_counter()
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            loss, _ = handle.policy(batch)
+        result[f"saved_bytes_{'checkpointing' if checkpointing else 'plain'}"] = sum(seen.values())
+        loss.backward()
+        result[f"step_s_{'checkpointing' if checkpointing else 'plain'}"] = round(time.perf_counter() - t0, 1)
+        handle.policy.zero_grad(set_to_none=True)
+    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
 def report(args: argparse.Namespace) -> dict:
     run = Path(args.run)
 
@@ -205,9 +251,10 @@ def report(args: argparse.Namespace) -> dict:
     lines += ["", f"Total stage time: {total / 60:.1f} min.", ""]
     doc = {"stages": rows, "total_minutes": round(total / 60, 1), "base_pi05": read("pi05/base.json"),
            "base_shallow": read("pi05_shallow/base.json"), "bundle": read("bundle_cpu.json"),
-           "events_check": read("events_check.json")}
+           "events_check": read("events_check.json"), "activations": read("activations.json")}
     for key, title in (("base_pi05", "pi05 (full depth)"), ("base_shallow", "pi05_shallow"), ("bundle", "bundle"),
-                       ("events_check", "build-events against the literal Algorithm 1")):
+                       ("events_check", "build-events against the literal Algorithm 1"),
+                       ("activations", "bytes kept for the backward pass, one training sample")):
         if doc[key]:
             lines += [f"## {title}", "", "```json", json.dumps(doc[key], indent=2), "```", ""]
     (run / "fullsize.md").write_text("\n".join(lines))
@@ -232,10 +279,15 @@ def main() -> None:
     c.add_argument("--fast", required=True)
     c.add_argument("--literal", required=True)
     c.add_argument("--out", required=True)
+    a = sub.add_parser("activations", help="bytes kept for backward per LoRA training sample, with/without checkpointing")
+    a.add_argument("--checkpoint", required=True)
+    a.add_argument("--dataset", required=True)
+    a.add_argument("--out", required=True)
     r = sub.add_parser("report", help="RUN/fullsize.md and fullsize.json from the run's timings and JSONs")
     r.add_argument("--run", required=True)
     args = ap.parse_args()
-    parts = {"base": base, "bundle": bundle, "compare-events": compare_events, "report": report}
+    parts = {"base": base, "bundle": bundle, "compare-events": compare_events, "activations": activations,
+             "report": report}
     print(json.dumps(parts[args.part](args), indent=2))
 
 

@@ -42,6 +42,8 @@ stage finetune-pi05 "$RUN/finetune_pi05/_SUCCESS" $EV finetune "${FULL[@]}" "${T
   dataset_dir="$RUN/dataset" init_from="$RUN/pi05/base" output_dir="$RUN/finetune_pi05"
 stage base-shallow "$RUN/pi05_shallow/base.json" $PY benchmarks/fullsize_cpu.py base --variant "$SHALLOW_V" \
   --dataset "$RUN/dataset" --out "$RUN/pi05_shallow"
+stage activations "$RUN/activations.json" $PY benchmarks/fullsize_cpu.py activations \
+  --checkpoint "$RUN/pi05_shallow/base" --dataset "$RUN/dataset" --out "$RUN/activations.json"
 stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${SHALLOW[@]}" "${TRAIN[@]}" steps=4 checkpoint_every=2 \
   dataset_dir="$RUN/dataset" init_from="$RUN/pi05_shallow/base" output_dir="$RUN/finetune"
 stage build-events "$RUN/events/_SUCCESS" $EV build-events batch_size=4 "label_dims=[x,y]" dataset_dir="$RUN/dataset" \

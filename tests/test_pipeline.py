@@ -52,7 +52,8 @@ def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_pat
     assert (run / "timings.tsv").read_text().count("\n") == len(STAGES)  # nothing ran twice
 
 
-FULLSIZE_STAGES = ("record", "import", "base-pi05", "finetune-pi05", "base-shallow", "finetune", "build-events",
+FULLSIZE_STAGES = ("record", "import", "base-pi05", "finetune-pi05", "base-shallow", "activations", "finetune",
+                   "build-events",
                    "events-literal", "events-check", "train-decoder", "calibrate", "export", "bundle-cpu",
                    "lerobot-policy", "rollout", "replay")
 
@@ -72,6 +73,7 @@ def test_fullsize_pipeline_runs_every_stage_at_tiny_size(tmp_path):
     doc = json.loads((run / "fullsize.json").read_text())
     assert doc["events_check"]["equal"] and doc["base_pi05"]["feature_hook"]["equal"]
     assert doc["bundle"]["estimator_hz"] > 0 and doc["bundle"]["bundle_bytes"] > 0
+    assert doc["activations"]["saved_bytes_checkpointing"] < doc["activations"]["saved_bytes_plain"]
     assert json.loads((run / "rollout" / "rollout.json").read_text())["outcome"]["ticks"] > 0
     assert json.loads((run / "replay" / "summary.json").read_text())["per_trial"][0]["inferences"] >= 1
     assert "| finetune-pi05 |" in (run / "fullsize.md").read_text()
