@@ -15,6 +15,7 @@ nav:
   - Deployment: deployment.md
   - Benchmark: benchmark.md
   - Results: results.md
+  - Full size: fullsize.md
   - The embedded world: sim.md
   - Architecture: architecture.md
   - Pipelines: pipelines.md
