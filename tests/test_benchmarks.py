@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {"HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "OMP_NUM_THREADS": "2", "PATH": "/usr/bin:/bin",
        "MUJOCO_GL": "egl", "EVENTVLA_PYTHON": sys.executable}
@@ -30,6 +32,7 @@ def test_gpu_check_runs_every_check_at_tiny_size_and_prints_one_json_document(tm
     assert doc["anchors"]["estimator_hz_rtx3090_paper"] == 15
 
 
+@pytest.mark.slow  # the fullsize pipeline's test (make test-slow) runs the same script's every part once more
 def test_fullsize_probe_builds_checks_the_feature_hook_saves_and_reloads_at_tiny_size(tmp_path):
     from eventvla.policy.synthetic import make_synthetic_dataset
 
