@@ -35,7 +35,7 @@ docs: env
 demo: env
 	pipelines/embedded.sh default
 
-## The stock pi05 at full size on this CPU, end to end with random weights (about an hour, 18 GB; docs/fullsize.md).
+## The stock pi05 at full size on this CPU, end to end with random weights (25 min, 18 GB; docs/fullsize.md).
 fullsize-cpu: env
 	pipelines/fullsize_cpu.sh runs/fullsize-cpu
 

@@ -144,14 +144,14 @@ def _construct(spec: VariantSpec, config: PI05Config, meta: bool = False, empty:
         return PI05Policy(config)
 
 
-def load_weights(policy: torch.nn.Module, state: dict[str, torch.Tensor], source: str, strict: bool = True) -> list[str]:
+def load_weights(policy: torch.nn.Module, state: dict[str, torch.Tensor], source: str) -> list[str]:
     """Puts ``state`` into ``policy`` by assignment, so that a loaded checkpoint is never resident twice (a
     4 B float32 pi05, 16.5 GB, loads on a 24 GB machine); every weight keeps the dtype and device the
     policy gave it. The policy's own load hooks run (they rename older lerobot keys). Returns the
     unexpected keys (stock checkpoints carry e.g. an unused ``lm_head``).
 
     Raises:
-        InputError: a weight of the policy missing from ``state`` (with ``strict``), or of another shape;
+        InputError: a weight of the policy missing from ``state`` (nothing was initialised), or of another shape;
             the message names ``source``.
     """
     placed = {n: (t.dtype, t.device) for n, t in [*policy.named_parameters(), *policy.named_buffers()]}
@@ -159,7 +159,7 @@ def load_weights(policy: torch.nn.Module, state: dict[str, torch.Tensor], source
         result = policy.load_state_dict(state, strict=False, assign=True)
     except RuntimeError as err:  # shape mismatches raise even when not strict
         raise InputError(f"{source}: {str(err)[:600]}") from err
-    if strict and result.missing_keys:
+    if result.missing_keys:
         raise InputError(f"{source}: {len(result.missing_keys)} weights missing for this policy, e.g. "
                          f"{result.missing_keys[:3]}")
     with torch.no_grad():
