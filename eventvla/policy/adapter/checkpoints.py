@@ -28,7 +28,7 @@ from eventvla.keys import image_keys
 from eventvla.policy.adapter.batches import _as_tensor_stats, stats_from_json, stats_to_json
 from eventvla.policy.adapter.handle import PolicyHandle
 from eventvla.policy.adapter.lora import BASE_SUBDIR, load_lora, load_named_adapter, save_lora
-from eventvla.policy.adapter.sizes import _construct, _lerobot_config, _resolve_device, load_weights
+from eventvla.policy.adapter.sizes import _construct, _lerobot_config, _resolve_device
 from eventvla.policy.tokenizer import shipped_tokenizer_dir
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
 
@@ -95,10 +95,37 @@ def _load_pretrained_pi05(policy: PI05Policy, directory: Path) -> None:
     fixed = policy._fix_pytorch_state_dict_keys(load_file(str(path)), policy.config)
     state = {k if k.startswith("model.") else f"model.{k}": v for k, v in fixed.items()}
     del fixed
-    try:  # unexpected keys (e.g. the unused lm_head of stock checkpoints) are ignored, as lerobot does
-        load_weights(policy, state, str(path))
-    except InputError as err:
-        raise PolicyCheckpointError(str(err)) from err
+    # unexpected keys (e.g. the unused lm_head of stock checkpoints) are ignored, as lerobot does
+    load_weights(policy, state, str(path), allow_unexpected=True)
+
+
+def load_weights(policy: torch.nn.Module, state: dict[str, torch.Tensor], source: str,
+                 allow_unexpected: bool = False) -> None:
+    """Puts ``state`` into ``policy`` by assignment, so that a loaded checkpoint is never resident twice (a
+    4 B float32 pi05, 16.5 GB, loads on a 24 GB machine); every weight keeps the dtype and device the
+    policy gave it. The policy's own load hooks run (they rename older lerobot keys). Strict: the policy
+    was built without initialising its weights (``_construct(empty=True)``).
+
+    Raises:
+        PolicyCheckpointError: a weight of the policy missing from ``state``, one of another shape, or
+            (unless ``allow_unexpected``) one the policy does not have; the message starts with ``source``.
+    """
+    placed = {n: (t.dtype, t.device) for n, t in [*policy.named_parameters(), *policy.named_buffers()]}
+    try:
+        result = policy.load_state_dict(state, strict=False, assign=True)
+    except RuntimeError as err:  # shape mismatches raise even when not strict
+        raise PolicyCheckpointError(f"{source}: {str(err)[:600]}") from err
+    if result.missing_keys:
+        raise PolicyCheckpointError(f"{source}: {len(result.missing_keys)} weights missing for this policy, e.g. "
+                                    f"{result.missing_keys[:3]}")
+    if result.unexpected_keys and not allow_unexpected:
+        raise PolicyCheckpointError(f"{source}: {len(result.unexpected_keys)} weights the policy does not have, "
+                                    f"e.g. {result.unexpected_keys[:3]}")
+    with torch.no_grad():
+        for name, tensor in [*policy.named_parameters(), *policy.named_buffers()]:
+            dtype, device = placed.get(name, (tensor.dtype, tensor.device))
+            if (tensor.dtype, tensor.device) != (dtype, device):
+                tensor.data = tensor.data.to(dtype=dtype, device=device)
 
 
 def save_policy(handle: PolicyHandle, out_dir: Path | str, extra: dict | None = None) -> Path:
@@ -216,13 +243,8 @@ def load_policy(checkpoint_dir: Path | str, expect_variant: str | None = None, d
     config.device = _resolve_device(device or pcfg.device)
     policy = _construct(spec, config, empty=True)
     weights = root / "model.safetensors"
-    try:
-        unexpected = load_weights(policy, load_file(str(weights), device=str(config.device)), str(weights))
-    except InputError as err:
-        raise PolicyCheckpointError(f"{weights} does not fit variant {spec.name!r} (sizes {spec.vlm}): {err}") from err
-    if unexpected:
-        raise PolicyCheckpointError(f"{weights} does not fit variant {spec.name!r} (sizes {spec.vlm}): "
-                                    f"{len(unexpected)} weights it does not have, e.g. {unexpected[:3]}")
+    load_weights(policy, load_file(str(weights), device=str(config.device)),
+                 f"{weights} does not fit variant {spec.name!r} (sizes {spec.vlm})")
     policy.eval()
     return PolicyHandle(policy, spec, pcfg, stats, tokenizer, meta)
 

@@ -18,19 +18,19 @@ from typing import Any
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.pi05 import PI05Config, PI05Policy
 
-from eventvla.errors import InputError
 from eventvla.policy.adapter.batches import stats_from_json
 from eventvla.policy.adapter.checkpoints import (
     STATS_FILE,
     TOKENIZER_SUBDIR,
     PolicyCheckpointError,
     load_policy,
+    load_weights,
     read_metadata,
     resolve_checkpoint,
     save_policy,
 )
 from eventvla.policy.adapter.handle import PolicyHandle
-from eventvla.policy.adapter.sizes import _variant_swap, load_weights
+from eventvla.policy.adapter.sizes import _variant_swap
 from eventvla.policy.variants import PolicyConfig, VariantSpec, get_variant
 
 #: The policy type under which lerobot's tools (``lerobot-rollout``, ``lerobot-eval``) load an eventvla
@@ -88,12 +88,7 @@ class EventvlaPI05Policy(PI05Policy):
         if len(checkpoint.files) != 1:  # not an eventvla export: lerobot's own streaming, strictly
             return super()._load_checkpoint(model, checkpoint, map_location, True)
         path = str(checkpoint.files[0])
-        try:
-            unexpected = load_weights(model, load_file(path, device=resolve_safetensors_device(map_location)), path)
-        except InputError as err:
-            raise PolicyCheckpointError(str(err)) from err
-        if unexpected:
-            raise PolicyCheckpointError(f"{path}: {len(unexpected)} weights the policy does not have, e.g. {unexpected[:3]}")
+        load_weights(model, load_file(path, device=resolve_safetensors_device(map_location)), path)
         return model
 
 

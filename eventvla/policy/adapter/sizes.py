@@ -122,7 +122,7 @@ def torch_dtype(name: str | torch.dtype) -> torch.dtype:
 def _construct(spec: VariantSpec, config: PI05Config, meta: bool = False, empty: bool = False) -> PI05Policy:
     """A PI05Policy of ``spec``'s sizes: randomly initialised, shapes only (``meta``), or with its weights
     allocated but not initialised (``empty``: every weight is loaded right after, see
-    :func:`load_weights`). At the stock sizes on a CPU the random initialisation is most of a 4-minute
+    ``checkpoints.load_weights``). At the stock sizes on a CPU the random initialisation is most of a 4-minute
     build (``uniform_``/``normal_`` over 4 B floats, and the first touch of 18 GB); a load skips it."""
     if empty:
         from transformers.initialization import no_init_weights
@@ -143,28 +143,3 @@ def _construct(spec: VariantSpec, config: PI05Config, meta: bool = False, empty:
                 return PI05Policy(config)
         return PI05Policy(config)
 
-
-def load_weights(policy: torch.nn.Module, state: dict[str, torch.Tensor], source: str) -> list[str]:
-    """Puts ``state`` into ``policy`` by assignment, so that a loaded checkpoint is never resident twice (a
-    4 B float32 pi05, 16.5 GB, loads on a 24 GB machine); every weight keeps the dtype and device the
-    policy gave it. The policy's own load hooks run (they rename older lerobot keys). Returns the
-    unexpected keys (stock checkpoints carry e.g. an unused ``lm_head``).
-
-    Raises:
-        InputError: a weight of the policy missing from ``state`` (nothing was initialised), or of another shape;
-            the message names ``source``.
-    """
-    placed = {n: (t.dtype, t.device) for n, t in [*policy.named_parameters(), *policy.named_buffers()]}
-    try:
-        result = policy.load_state_dict(state, strict=False, assign=True)
-    except RuntimeError as err:  # shape mismatches raise even when not strict
-        raise InputError(f"{source}: {str(err)[:600]}") from err
-    if result.missing_keys:
-        raise InputError(f"{source}: {len(result.missing_keys)} weights missing for this policy, e.g. "
-                         f"{result.missing_keys[:3]}")
-    with torch.no_grad():
-        for name, tensor in [*policy.named_parameters(), *policy.named_buffers()]:
-            dtype, device = placed.get(name, (tensor.dtype, tensor.device))
-            if (tensor.dtype, tensor.device) != (dtype, device):
-                tensor.data = tensor.data.to(dtype=dtype, device=device)
-    return list(result.unexpected_keys)
