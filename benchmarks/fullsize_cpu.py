@@ -83,12 +83,9 @@ def base(args: argparse.Namespace) -> dict:
         handle = load_policy(ckpt, expect_variant=args.variant, device="cpu")
         result["loaded_s"] = round(time.perf_counter() - t0, 1)
     else:
-        one = torch.ones(features["action"]["shape"][0])
-        block = {"q01": -one, "q99": one, "mean": 0 * one, "std": one, "min": -one, "max": one}
-        from eventvla.policy.adapter import ABS_ACTION_STATS
+        from policy_pi05_gpu import _stats  # unit normalisation: random weights need no real statistics
 
-        stats = {"observation.state": block, "action": block, ABS_ACTION_STATS: block}
-        handle = build_policy(pcfg, features, stats, seed=args.seed)
+        handle = build_policy(pcfg, features, _stats(features["action"]["shape"][0]), seed=args.seed)
         result["build_s"] = round(time.perf_counter() - t0, 1)
         result["build_peak_rss_gib"] = _peak_rss_gib()
         t0 = time.perf_counter()
@@ -234,14 +231,15 @@ def activations(args: argparse.Namespace) -> dict:
 
 
 def report(args: argparse.Namespace) -> dict:
+    from eventvla.report import read_timings
+
     run = Path(args.run)
 
     def read(name: str) -> dict:
         path = run / name
         return json.loads(path.read_text()) if path.is_file() else {}
 
-    rows = [line.split("\t") for line in (run / "timings.tsv").read_text().splitlines()] \
-        if (run / "timings.tsv").is_file() else []
+    rows = read_timings(run)
     lines = ["# Full-size pi05 on this CPU (pipelines/fullsize_cpu.sh)", "",
              "| stage | seconds | peak RSS GiB |", "|---|---:|---:|"]
     for fields in rows:

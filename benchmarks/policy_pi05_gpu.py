@@ -27,12 +27,12 @@ def _features(size):
     return {**feats, "observation.state": {"shape": (4,), "names": NAMES}, "action": {"shape": (4,), "names": NAMES}}
 
 
-def _stats():
+def _stats(dims: int = 4):
     import numpy as np
 
     from eventvla.policy.adapter import ABS_ACTION_STATS
 
-    one = np.ones(4)
+    one = np.ones(dims)
     block = {"q01": -one, "q99": one, "mean": 0 * one, "std": one, "min": -one, "max": one}
     return {"observation.state": block, "action": block, ABS_ACTION_STATS: block}
 

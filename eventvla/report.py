@@ -135,7 +135,7 @@ def _loss_plot(metrics: list[dict], out: Path, title: str) -> Path | None:
     return save_png(fig, out, dpi=110, tight=False)
 
 
-def _timings(run: Path) -> list[list[str]]:
+def read_timings(run: Path) -> list[list[str]]:
     """The fields of each line of ``timings.tsv`` (stage, seconds, peak RSS MiB: older runs have no third
     field); empty without the file."""
     path = run / "timings.tsv"
@@ -156,7 +156,7 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
         rows.append({"target": target, "measured": "-" if measured is None else measured,
                      "met": "no data" if measured is None else "yes" if met else "no"})
 
-    timings = _timings(run)
+    timings = read_timings(run)
     minutes = sum(float(fields[1]) for fields in timings if len(fields) >= 2) / 60
     add(f"stage time <= {targets.stage_minutes_max:g} min", f"{minutes:.1f} min" if timings else None,
         minutes <= targets.stage_minutes_max)
@@ -247,7 +247,7 @@ def build_report(cfg: ReportConfig) -> Path:
     parts.append(f"## Targets ({met} of {len(targets)} met)\n\n" + _table(targets))
     atomic_write_json(figs / "targets.json", targets)
 
-    timings = [dict(zip(("stage", "seconds", "peak RSS MiB"), fields, strict=False)) for fields in _timings(run)]
+    timings = [dict(zip(("stage", "seconds", "peak RSS MiB"), fields, strict=False)) for fields in read_timings(run)]
     parts.append("## Stage wall times (this machine)\n\n" + _table(timings))
 
     summary = _json(run / "dataset" / "import_summary.json")

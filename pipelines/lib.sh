@@ -19,12 +19,9 @@ stage() {
     return
   fi
   echo "[$name] $*"
-  local start=$SECONDS rss="$RUN/logs/$name.rss"
-  if [[ -x /usr/bin/time ]]; then
-    /usr/bin/time -q -f %M -o "$rss" "$@" 2>&1 | tee "$RUN/logs/$name.log"
-  else
-    "$@" 2>&1 | tee "$RUN/logs/$name.log"
-  fi
+  local start=$SECONDS rss="$RUN/logs/$name.rss" timer=()
+  [[ -x /usr/bin/time ]] && timer=(/usr/bin/time -q -f %M -o "$rss")
+  "${timer[@]}" "$@" 2>&1 | tee "$RUN/logs/$name.log"
   local kib
   kib=$(tail -n 1 "$rss" 2>/dev/null || true)
   printf '%s\t%d\t%s\n' "$name" $((SECONDS - start)) "$( [[ $kib =~ ^[0-9]+$ ]] && echo $((kib / 1024)) )" >> "$TIMINGS"
