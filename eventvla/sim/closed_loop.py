@@ -135,6 +135,9 @@ class Replayer:
             torch.set_num_threads(threads)
         self.chunk_source = chunk_source
         self.lazy_images = bool(lazy_images)
+        # worlds (a MuJoCo model, data and renderer each) kept between groups of trials: a reset world
+        # steps exactly as a new one, and building a renderer costs about 40 ms (see :meth:`close`)
+        self._worlds: dict[int, list[Any]] = {}
         self.bundle = load_bundle(bundle)
         self.policy_dir = Path(policy).resolve()
         self.image_size = int(self.bundle.image_shape[1])
@@ -200,7 +203,7 @@ class Replayer:
         from eventvla.runtime.schedulers import build_scheduler
         from eventvla.sim.expert import ORACLE_THRESHOLD, ExpertChunks, PerturbationOracle
         from eventvla.sim.video import write_trial_video
-        from eventvla.sim.world import World, WorldConfig
+        from eventvla.sim.world import WorldConfig
 
         check_names([method], [setting])
         task, condition = SETTINGS[setting]
@@ -227,7 +230,7 @@ class Replayer:
                 trial_seed = int(seed) + int(trial)
                 wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
                                    seed=trial_seed, time_limit_s=time_limit_s)
-                world = stack.enter_context(World(wcfg, lazy_images=self.lazy_images))
+                world = self._world(len(worlds), wcfg)
                 env = AsRecorded(world, self.image_size) if self.render_size else world
                 # (the oracle's anchor is the request's time: it declares anchor_from_policy = False)
                 estimator = PerturbationOracle(world) if oracle else bundle_estimator
@@ -267,6 +270,29 @@ class Replayer:
                 write_trial_video(path, trial_frames, record, video or VideoOptions(enabled=True))
             out.append(record)
         return out
+
+    def _world(self, index: int, cfg: Any) -> Any:
+        """The ``index``-th pooled world of ``cfg``'s image size, configured for ``cfg`` (reset by the run)."""
+        from eventvla.sim.world import World
+
+        pool = self._worlds.setdefault(cfg.image_size, [])
+        while len(pool) <= index:
+            pool.append(World(cfg, lazy_images=self.lazy_images))
+        pool[index].configure(cfg)
+        return pool[index]
+
+    def close(self) -> None:
+        """Closes the pooled worlds' renderers (the Replayer stays usable: worlds are built again)."""
+        for pool in self._worlds.values():
+            for world in pool:
+                world.close()
+        self._worlds.clear()
+
+    def __enter__(self) -> Replayer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def _record(self, method: str, setting: str, trial: int, seed: int, time_limit_s: float, sched: Any, ctl: Any,
                 result: Any, outcome: dict, estimator: str) -> dict[str, Any]:

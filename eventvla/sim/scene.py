@@ -117,6 +117,11 @@ def scene_xml(image_size: int = 128) -> str:
     <position name="gripper" joint="finger_left" kp="400" dampratio="1" forcerange="-12 12"
               ctrlrange="0 {FINGER_TRAVEL}"/>
   </actuator>
+  <sensor>
+    <!-- the obstacle-contact latch (World.step): contacts of the operator's hand with the robot, the cube -->
+    <contact name="obstacle_hand" geom1="obstacle" subtree2="hand" data="found" num="1"/>
+    <contact name="obstacle_cube" geom1="obstacle" geom2="cube" data="found" num="1"/>
+  </sensor>
 </mujoco>
 """
 

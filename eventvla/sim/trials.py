@@ -220,10 +220,13 @@ def run_jobs(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], workers: i
     groups = lockstep_groups(todo, cfg.batch_trials)
     if groups and (workers <= 1 or len(groups) == 1):
         _init_worker(cfg)
-        with tqdm(total=len(todo), desc="trials", unit="trial") as bar:
-            for group in groups:
-                _run_group(cfg, out_dir, group, digest)
-                bar.update(len(group))
+        try:
+            with tqdm(total=len(todo), desc="trials", unit="trial") as bar:
+                for group in groups:
+                    _run_group(cfg, out_dir, group, digest)
+                    bar.update(len(group))
+        finally:
+            _WORKER.pop("replayer").close()
     elif groups:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed

@@ -52,6 +52,11 @@ SCENE_STATE_NAMES = ("cube_x", "cube_y", "cube_z", "plate_x", "plate_y", "obstac
 _SAMPLE_EVERY = PHYSICS_HZ // JOINT_STATE_HZ
 
 
+def _as_slice(addresses: list[int]) -> slice | list[int]:
+    start = addresses[0]
+    return slice(start, start + len(addresses)) if addresses == list(range(start, start + len(addresses))) else addresses
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """One episode's world.
@@ -139,16 +144,19 @@ class World:
         self.data = mujoco.MjData(self.model)
         self._renderer = mujoco.Renderer(self.model, cfg.image_size, cfg.image_size) if cfg.render else None
         name = self.model
-        self._qadr = [name.joint(j).qposadr[0] for j in ("x", "y", "z", "finger_left", "finger_right")]
-        self._vadr = [name.joint(j).dofadr[0] for j in ("x", "y", "z", "finger_left", "finger_right")]
+        self._qadr = [int(name.joint(j).qposadr[0]) for j in ("x", "y", "z", "finger_left", "finger_right")]
+        self._vadr = [int(name.joint(j).dofadr[0]) for j in ("x", "y", "z", "finger_left", "finger_right")]
+        # the five robot joints as slices when their addresses are contiguous (views: cheaper than a list index)
+        self._qsel = _as_slice(self._qadr)
+        self._vsel = _as_slice(self._vadr)
+        # the obstacle-contact sensors (scene_xml): contacts of the obstacle with the hand's subtree, the cube
+        self._contact_sensors = [int(name.sensor(s).adr[0]) for s in ("obstacle_hand", "obstacle_cube")]
         cube_joint = name.joint("cube")
         self._cube_q, self._cube_v = cube_joint.qposadr[0], cube_joint.dofadr[0]
         self._plate_mocap = name.body("plate").mocapid[0]
         self._obstacle_mocap = name.body("obstacle").mocapid[0]
         geom = {g: name.geom(g).id for g in ("cube", "plate", "obstacle", "finger_left", "finger_right", "palm")}
         self._g = geom
-        self._robot_geoms = np.array([geom["finger_left"], geom["finger_right"], geom["palm"]])
-        self._touch_geoms = frozenset(int(g) for g in (*self._robot_geoms, geom["cube"]))  # what may not touch the hand
         self.instruction = INSTRUCTIONS[cfg.task]
         self.layout: Layout | None = None
         self.perturbations: list[Perturbation] = []
@@ -164,11 +172,7 @@ class World:
                 ``image_size`` and ``render``): cheaper than building a new World.
         """
         if cfg is not None:
-            if (cfg.image_size, cfg.render) != (self.cfg.image_size, self.cfg.render):
-                raise ValueError(f"reset(cfg): image_size/render {cfg.image_size}/{cfg.render} differ from the "
-                                 f"world's {self.cfg.image_size}/{self.cfg.render}; build a new World")
-            self.cfg = cfg
-            self.instruction = INSTRUCTIONS[cfg.task]
+            self.configure(cfg)
         mj, m, d = self._mj, self.model, self.data
         rng = np.random.default_rng([self.cfg.seed, TASKS.index(self.cfg.task), CONDITIONS.index(self.cfg.condition)])
         self.layout = layout = sample_layout(rng, self.cfg.task, self.cfg.condition, self.cfg.layout,
@@ -196,10 +200,20 @@ class World:
         self.perturbations = []
         self.steps = 0
         self._substeps = 0
+        self._pairs: tuple[int, set[tuple[int, int]]] | None = None
         self._protocol = make_protocol(self.cfg.task, self.cfg.condition, rng, layout)
         self._update_stages()
         self.joint_samples = [(0.0, *self._joint_state())]
         return self._observe()
+
+    def configure(self, cfg: WorldConfig) -> None:
+        """Makes ``cfg`` the episode config of the next :meth:`reset` (same ``image_size`` and
+        ``render``): a world reused for another task, condition or seed (cheaper than a new World)."""
+        if (cfg.image_size, cfg.render) != (self.cfg.image_size, self.cfg.render):
+            raise ValueError(f"reset(cfg): image_size/render {cfg.image_size}/{cfg.render} differ from the "
+                             f"world's {self.cfg.image_size}/{self.cfg.render}; build a new World")
+        self.cfg = cfg
+        self.instruction = INSTRUCTIONS[cfg.task]
 
     def step(self, action: np.ndarray) -> Observation:
         """Applies one 30 Hz control step of the target ``action`` = ``[x, y, z, gripper]``.
@@ -211,15 +225,20 @@ class World:
         target = np.clip(action[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
         grip = float(np.clip(action[3], 0.0, 1.0)) * FINGER_TRAVEL
         d.ctrl[:] = self._ctrl = np.array([*target, grip])
-        self.joint_samples = []
+        self.joint_samples = samples = []
+        # the obstacle-contact latch reads the two contact sensors, which count the step's contacts of the
+        # obstacle with the hand or the cube (the same contacts d.contact lists after mj_step)
+        sensors, (hand_touch, cube_touch) = d.sensordata, self._contact_sensors
+        latch = self._latch
         for _ in range(SUBSTEPS):
-            self._advance_plate()
+            if self._plate_motion is not None:
+                self._advance_plate()
             mj.mj_step(m, d)
             self._substeps += 1
             if self._substeps % _SAMPLE_EVERY == 0:
-                self.joint_samples.append((self._substeps / PHYSICS_HZ, *self._joint_state()))
-            if d.ncon and self._touching_obstacle():
-                self._latch.obstacle_contact = True
+                samples.append((self._substeps / PHYSICS_HZ, *self._joint_state()))
+            if not latch.obstacle_contact and (sensors[hand_touch] or sensors[cube_touch]):
+                latch.obstacle_contact = True
         self.steps += 1
         self._update_stages()
         self.perturbations.extend(self._protocol.update(self))
@@ -328,23 +347,18 @@ class World:
             self._plate_motion = None
 
     def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        q, v = self.data.qpos[self._qadr], self.data.qvel[self._vadr]
-        pos = np.array([q[0], q[1], q[2], (q[3] + q[4]) / (2 * FINGER_TRAVEL)], dtype=np.float32)
-        vel = np.array([v[0], v[1], v[2], (v[3] + v[4]) / (2 * FINGER_TRAVEL)], dtype=np.float32)
+        x, y, z, left, right = self.data.qpos[self._qsel].tolist()
+        vx, vy, vz, vleft, vright = self.data.qvel[self._vsel].tolist()
+        pos = np.array([x, y, z, (left + right) / (2 * FINGER_TRAVEL)], dtype=np.float32)
+        vel = np.array([vx, vy, vz, (vleft + vright) / (2 * FINGER_TRAVEL)], dtype=np.float32)
         return pos, vel
 
     def _contact_pairs(self) -> set[tuple[int, int]]:
-        n = self.data.ncon
-        return {(int(a), int(b)) for a, b in self.data.contact.geom[:n]} if n else set()
-
-    def _touching_obstacle(self) -> bool:
-        # called on every physics substep with contacts: plain Python over the few contact pairs is
-        # about 4x faster here than numpy on a (ncon, 2) array
-        obstacle, touch = self._g["obstacle"], self._touch_geoms
-        for a, b in self.data.contact.geom[:self.data.ncon].tolist():
-            if (a == obstacle and b in touch) or (b == obstacle and a in touch):
-                return True
-        return False
+        # the geom pairs of the last physics step's contacts, computed once per step (reset clears them)
+        if self._pairs is None or self._pairs[0] != self._substeps:
+            n = self.data.ncon
+            self._pairs = (self._substeps, {tuple(p) for p in self.data.contact.geom[:n].tolist()} if n else set())
+        return self._pairs[1]
 
     def _update_stages(self) -> None:
         la, t = self._latch, self.t

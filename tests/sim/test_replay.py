@@ -142,6 +142,19 @@ def test_lockstep_trials_equal_one_at_a_time(run_dir, method):  # noqa: F811
             assert scores and np.allclose(*zip(*scores, strict=True), atol=1e-4)
 
 
+def test_pooled_worlds_give_the_records_of_new_ones(run_dir):  # noqa: F811
+    """The Replayer keeps its worlds between groups; one reused for another task and seed records
+    byte-identically to a new Replayer's, and close() leaves the Replayer usable."""
+    with Replayer(run_dir / "bundle", run_dir / "finetune/final") as rep:
+        rep.run_trials("gap5", "moving_target", [0, 1], seed=5, time_limit_s=1.0)
+        reused = rep.run_trials("gap5", "dynamic_obstacle", [1], seed=5, time_limit_s=1.0)
+        rep.close()
+        rebuilt = rep.run_trial("gap5", "dynamic_obstacle", trial=1, seed=5, time_limit_s=1.0)
+    with Replayer(run_dir / "bundle", run_dir / "finetune/final") as fresh:
+        new = fresh.run_trial("gap5", "dynamic_obstacle", trial=1, seed=5, time_limit_s=1.0)
+    assert json.dumps(reused[0], sort_keys=True) == json.dumps(new, sort_keys=True) == json.dumps(rebuilt, sort_keys=True)
+
+
 def test_trials_under_a_latency_model_record_their_delays(run_dir):  # noqa: F811
     from eventvla.runtime.latency import LatencyConfig
     from eventvla.sim.trials import TrialSettings, fingerprint

@@ -88,6 +88,33 @@ def test_obstruction_follows_whatever_drives_the_robot():
         assert w.obstacle_contact and w.stages()["pick"] and not w.stages()["avoid"]
 
 
+def test_obstacle_contact_sensors_see_exactly_the_contacts_mujoco_lists():
+    """The latch reads two contact sensors; on every physics step they must agree with a scan of
+    ``data.contact`` for a pair of the obstacle and the palm, a finger or the cube."""
+    import types
+
+    import mujoco
+
+    with World(WorldConfig(task="pick_place", condition="dynamic", seed=1, render=False)) as w:
+        w.reset()
+        g = {n: w.model.geom(n).id for n in ("obstacle", "palm", "finger_left", "finger_right", "cube")}
+        touch = {g["palm"], g["finger_left"], g["finger_right"], g["cube"]}
+        seen = []
+
+        def step(m, d):
+            mujoco.mj_step(m, d)
+            pairs = d.contact.geom[:d.ncon].tolist()
+            scan = any((a == g["obstacle"] and b in touch) or (b == g["obstacle"] and a in touch) for a, b in pairs)
+            seen.append((scan, bool(d.sensordata[0] or d.sensordata[1])))
+
+        w._mj = types.SimpleNamespace(mj_step=step)
+        for action in _straight_driver(w):
+            w.step(action)
+        scans, sensors = zip(*seen, strict=True)
+        assert any(scans) and scans == sensors
+        assert w.obstacle_contact
+
+
 def test_static_obstacle_stays_and_plate_never_moves_in_static_conditions(teleop_episode):
     w, _, _ = teleop_episode("pick_place", "static", 4)
     assert w.perturbations == [] and not np.allclose(w.obstacle_pos()[:2], OBSTACLE_PARK[:2])
