@@ -90,7 +90,8 @@ def main() -> None:
                     seconds[name] += spent
                     out[name] = {"s_per_trial": spent / args.trials,
                                  "full": sum(r["stages"]["full"] for r in recs), "records": recs}
-                for ref in [n for n in out if n != "after"]:
+                refs = [n for n in out if n != "after"]
+                for ref in refs:
                     for a, b in zip(out[ref]["records"], out["after"]["records"], strict=True):
                         starts = [[(c["cause"], c["start_tick"]) for c in r["chunks"]] for r in (a, b)]
                         if a["stages"] != b["stages"] or starts[0] != starts[1]:
@@ -98,7 +99,7 @@ def main() -> None:
                                            "stages_equal": a["stages"] == b["stages"]})
                 cell = cells[f"{method}/{setting}"] = {
                     n: {"s_per_trial": round(v["s_per_trial"], 3), "full_successes": v["full"]} for n, v in out.items()}
-                for ref in [n for n in out if n != "after"]:
+                for ref in refs:
                     cell[f"speedup_vs_{ref}"] = round(out[ref]["s_per_trial"] / out["after"]["s_per_trial"], 2)
         n = args.trials * len(args.methods) * len(args.settings)
         print(json.dumps({"trials": n, "batch": args.batch, "chunk_source": args.chunk_source,

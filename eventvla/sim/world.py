@@ -162,6 +162,9 @@ class World:
         self.perturbations: list[Perturbation] = []
         self.joint_samples: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.steps = 0
+        self._substeps = 0
+        # (physics step, geom pairs of its contacts): _contact_pairs' once-per-step cache
+        self._pairs: tuple[int, set[tuple[int, int]]] | None = None
 
     # ------------------------------------------------------------------ episode
     def reset(self, cfg: WorldConfig | None = None) -> Observation:
@@ -200,7 +203,7 @@ class World:
         self.perturbations = []
         self.steps = 0
         self._substeps = 0
-        self._pairs: tuple[int, set[tuple[int, int]]] | None = None
+        self._pairs = None
         self._protocol = make_protocol(self.cfg.task, self.cfg.condition, rng, layout)
         self._update_stages()
         self.joint_samples = [(0.0, *self._joint_state())]
@@ -210,7 +213,7 @@ class World:
         """Makes ``cfg`` the episode config of the next :meth:`reset` (same ``image_size`` and
         ``render``): a world reused for another task, condition or seed (cheaper than a new World)."""
         if (cfg.image_size, cfg.render) != (self.cfg.image_size, self.cfg.render):
-            raise ValueError(f"reset(cfg): image_size/render {cfg.image_size}/{cfg.render} differ from the "
+            raise ValueError(f"configure/reset(cfg): image_size/render {cfg.image_size}/{cfg.render} differ from the "
                              f"world's {self.cfg.image_size}/{self.cfg.render}; build a new World")
         self.cfg = cfg
         self.instruction = INSTRUCTIONS[cfg.task]
