@@ -1,10 +1,12 @@
-# The embedded demo: 20 static + 80 dynamic demos per task, a 400-episode base corpus, the tiny pi05.
+# The embedded demo: 20 static + 80 dynamic demos per task, a 700-episode base corpus, the tiny pi05.
 # Each array holds Hydra overrides for one stage (paths are set by pipelines/embedded.sh).
 BASE_RECORD=(sim_preset=base_corpus)
 RECORD=(sim_preset=default)
 IMPORT=(use_videos=false)  # PNG frames: training decodes them far faster than AV1 video on a CPU
-TRAIN_BASE=()  # conf/train_base.yaml: 10000 steps on the DART base corpus
-FINETUNE=(steps=600 checkpoint_every=200)
+# conf/train_base.yaml (10000 steps, every episode, the auxiliary loss at 0.2) with 84 px policy images:
+# the 64 px frames upsampled to 36 patches a camera instead of 16 (docs/results.md, issue 26's 84 px point)
+TRAIN_BASE=(policy.image_size=84)
+FINETUNE=(steps=600 checkpoint_every=200 policy.image_size=84)
 EVENTS=(batch_size=32 "label_dims=[x,y]")  # the label on the table-plane path: docs/events.md, "Event labels"
 DECODER=(steps=2000)
 CALIBRATE=()

@@ -1,5 +1,5 @@
 dataset_dir: /root/.cache/eventvla/base/aa19148177b86bbd/dataset
-output_dir: /root/.cache/eventvla/base/aa19148177b86bbd/train
+output_dir: runs/split/px84/base
 init_from: ''
 episodes: all
 episodes_by_task: {}
@@ -19,15 +19,17 @@ cache_in_memory: true
 normalization: auto
 augment:
   shift_px: 0
+gradient_checkpointing: false
 aux:
   weight: 0.2
   feature: observation.environment_state
   queries: 4
   hidden: 128
+adapters: shared
 policy:
   variant: tiny
   chunk_size: 50
-  image_size: 56
+  image_size: 84
   num_inference_steps: 10
   tokenizer_max_length: 64
   use_relative_actions: true
