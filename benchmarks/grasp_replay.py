@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from eventvla.io import atomic_write_text
+
 
 def replay_trial(record: dict) -> dict:
     """The close tick, the chunk executing then and the gripper-cube offset (mm) of one static trial."""
@@ -35,8 +37,8 @@ def replay_trial(record: dict) -> dict:
                          "trial (a dynamic one's perturbations react to the policy's motion)")
     cfg = WorldConfig(task=record["task"], condition=record["condition"], seed=int(record["seed"]),
                       time_limit_s=float(record["time_limit_s"]))
-    arrivals = sorted(int(c["arrival_tick"]) for c in record["chunks"]
-                      if c.get("arrival_tick") is not None and not c.get("rejected"))
+    arrivals = [int(c["arrival_tick"]) for c in record["chunks"] if c.get("arrival_tick") is not None
+                and not c.get("rejected")]
     close_tick, offset = None, None
     with World(cfg, lazy_images=True) as world:
         world.reset()
@@ -47,7 +49,7 @@ def replay_trial(record: dict) -> dict:
             previous = action[3]
             world.step(action)
         stages = world.stages()
-    chunk = sum(1 for a in arrivals if close_tick is not None and a <= close_tick)  # the one executing
+    chunk = 0 if close_tick is None else sum(a <= close_tick for a in arrivals)  # the last to arrive executes
     return {"pick": bool(record["stages"]["pick"]), "replay_agrees": stages == record["stages"],
             "close_tick": close_tick, "chunk": chunk,
             "offset_mm": None if offset is None else float(np.linalg.norm(offset))}
@@ -85,7 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
         result[method] = summarise([replay_trial(json.loads(f.read_text())) for f in files])
     text = json.dumps(result, indent=1)
     if args.out:
-        Path(args.out).write_text(text + "\n")
+        atomic_write_text(args.out, text + "\n")
     print(text)
     return result
 

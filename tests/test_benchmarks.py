@@ -8,7 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,42 +51,3 @@ def test_fullsize_probe_builds_checks_the_feature_hook_saves_and_reloads_at_tiny
     assert "loaded_s" in loaded and "build_s" not in loaded
     assert loaded["parameters"] == built["parameters"]
 
-
-def _teleop_record(tmp_path: Path, seed: int) -> Path:
-    """A static pick_place trial record of the scripted operator: the fields grasp_replay reads."""
-    from eventvla.sim.teleop import ScriptedTeleop
-    from eventvla.sim.world import World, WorldConfig
-
-    cfg = WorldConfig(task="pick_place", condition="static", seed=seed, time_limit_s=12.0)
-    actions = []
-    with World(cfg, lazy_images=True) as world:
-        obs, teleop = world.reset(), ScriptedTeleop(world, seed=seed)
-        while not world.done:
-            actions.append(teleop.act(obs).tolist())
-            obs = world.step(np.asarray(actions[-1]))
-        stages = world.stages()
-    folder = tmp_path / "bench" / "trials" / "gap45" / "static_obstacle"
-    folder.mkdir(parents=True)
-    record = {"task": "pick_place", "condition": "static", "setting": "static_obstacle", "trial": 0, "seed": seed,
-              "time_limit_s": 12.0, "actions": actions, "stages": stages,
-              "chunks": [{"arrival_tick": 5, "rejected": None}, {"arrival_tick": 55, "rejected": None}]}
-    (folder / "trial_0000.json").write_text(json.dumps(record))
-    return folder / "trial_0000.json"
-
-
-def test_grasp_replay_finds_the_operators_close_beside_the_cube_and_refuses_a_dynamic_trial(tmp_path):
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import grasp_replay
-
-    path = _teleop_record(tmp_path, seed=3)
-    record = json.loads(path.read_text())
-    assert record["stages"]["pick"]  # the operator picks this layout
-    row = grasp_replay.replay_trial(record)
-    assert row["pick"] and row["replay_agrees"] and row["close_tick"] is not None and row["offset_mm"] < 20.0
-    assert row["chunk"] == (1 if row["close_tick"] < 55 else 2)
-    out = grasp_replay.main(["--bench", str(tmp_path / "bench"), "--methods", "gap45", "--out", str(tmp_path / "g.json")])
-    assert out["gap45"]["pick"] == 1 and json.loads((tmp_path / "g.json").read_text()) == out
-    never_closed = grasp_replay.replay_trial(dict(record, actions=[a[:3] + [1.0] for a in record["actions"]]))
-    assert never_closed["close_tick"] is None and not never_closed["replay_agrees"]  # it picks nothing
-    with pytest.raises(SystemExit, match="static pick_place"):
-        grasp_replay.replay_trial(dict(record, condition="dynamic"))

@@ -6,14 +6,18 @@ from eventvla.sim.teleop import ScriptedTeleop
 from eventvla.sim.world import World, WorldConfig
 
 
-def run_teleop(task, condition, seed, reaction_delay_s=0.3, render=False, **world):
-    """Runs one episode to ``done``; returns (world, teleop, observations). The world is closed."""
+def run_teleop(task, condition, seed, reaction_delay_s=0.3, render=False, actions=None, **world):
+    """Runs one episode to ``done``; returns (world, teleop, observations). The world is closed.
+    ``actions``, a list, receives every command sent."""
     w = World(WorldConfig(task=task, condition=condition, seed=seed, render=render, **world))
     obs = w.reset()
     teleop = ScriptedTeleop(w, reaction_delay_s=reaction_delay_s, seed=seed)
     observations = [obs]
     while not w.done:
-        obs = w.step(teleop.act(obs))
+        action = teleop.act(obs)
+        if actions is not None:
+            actions.append(action.tolist())
+        obs = w.step(action)
         observations.append(obs)
     w.close()
     return w, teleop, observations
