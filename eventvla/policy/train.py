@@ -24,7 +24,7 @@ from eventvla.errors import InputError
 from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.auxiliary import AuxSettings
-from eventvla.policy.variants import PolicyConfig
+from eventvla.policy.variants import ARCHITECTURE_FIELDS, PolicyConfig
 from eventvla.training import (
     RUN_CONFIG,
     STATE_JSON,
@@ -244,6 +244,13 @@ def train(cfg: TrainConfig) -> Path:
         if base_meta["variant"] != cfg.policy.variant:
             raise TrainError(f"init_from={cfg.init_from}: checkpoint variant is '{base_meta['variant']}', expected "
                             f"'{cfg.policy.variant}' (policy={cfg.policy.variant}); pick policy={base_meta['variant']}")
+        base_pcfg = base_meta.get("policy_config", {})
+        for name in ARCHITECTURE_FIELDS:
+            ours, theirs = getattr(cfg.policy, name), base_pcfg.get(name, getattr(cfg.policy, name))
+            if ours != theirs:
+                raise TrainError(f"init_from={cfg.init_from}: the base was trained with policy.{name}={theirs}, "
+                                 f"the config says policy.{name}={ours}; the fine-tune keeps the base's "
+                                 f"architecture, so set policy.{name}={theirs} (or train a base with {ours})")
     accelerator = Accelerator(cpu=cfg.policy.device == "cpu", mixed_precision=cfg.mixed_precision,
                               dataloader_config=DataLoaderConfiguration(use_seedable_sampler=True))
     seed_everything(cfg.seed + accelerator.process_index)
@@ -262,9 +269,6 @@ def train(cfg: TrainConfig) -> Path:
     try:
         if cfg.init_from:
             handle = adapter.load_policy(cfg.init_from, expect_variant=cfg.policy.variant, device=device)
-            if handle.chunk_size != cfg.policy.chunk_size:
-                raise TrainError(f"init_from={cfg.init_from}: chunk_size {handle.chunk_size}, "
-                                f"config policy.chunk_size={cfg.policy.chunk_size}")
             mismatch = _feature_mismatch(handle, features)
             if cfg.normalization == "base" and mismatch:
                 raise TrainError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")

@@ -137,6 +137,11 @@ def get_variant(name: str) -> VariantSpec:
     return VARIANTS[name]
 
 
+# PolicyConfig fields that shape the weights or what they were trained on: a checkpoint built from a base
+# (finetune init_from=...) keeps the base's, so a config naming others is refused, not silently ignored.
+ARCHITECTURE_FIELDS = ("chunk_size", "image_size", "tokenizer_max_length", "use_relative_actions")
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """The policy preset (config group ``conf/policy/<name>.yaml``): which variant and how it runs.

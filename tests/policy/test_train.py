@@ -147,6 +147,18 @@ def test_finetune_from_another_variant_fails_clearly(trained, dataset, tmp_path)
                                                     "policy=pi05", "policy.device=cpu", f"output_dir={tmp_path / 'f'}"]))
 
 
+def test_finetune_with_another_architecture_than_the_base_fails_clearly(trained, dataset, tmp_path):
+    from eventvla.policy.adapter import read_metadata, resolve_checkpoint
+    from eventvla.policy.train import TrainError
+
+    base = trained["base"]
+    size = read_metadata(resolve_checkpoint(base))["policy_config"]["image_size"]
+    with pytest.raises(TrainError, match=f"trained with policy.image_size={size}, the config says policy.image_size=84"):
+        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"init_from={base}",
+                                                    "policy.image_size=84", f"output_dir={tmp_path / 'f'}"]))
+    assert not (tmp_path / "f" / "final").exists()
+
+
 def test_pi05_variant_builds_on_meta_with_lora():
     from policy_helpers import FEATURES
 
