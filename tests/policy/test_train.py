@@ -159,6 +159,27 @@ def test_finetune_with_another_architecture_than_the_base_fails_clearly(trained,
     assert not (tmp_path / "f" / "final").exists()
 
 
+def test_finetune_from_a_lerobot_checkpoint_through_pretrained_dir(trained, dataset, tmp_path):
+    """The real pi05's path (README: a local lerobot checkpoint, ``init_from=`` empty), on the tiny sizes: a
+    lerobot-format model.safetensors is loaded as the base, LoRA trains on it, and the output rebuilds it."""
+    from safetensors.torch import save_file
+
+    from eventvla.policy.adapter import load_policy
+
+    base = load_policy(trained["base"], device="cpu").policy
+    stock = tmp_path / "stock"
+    stock.mkdir()
+    save_file({k: v.contiguous() for k, v in base.state_dict().items()}, str(stock / "model.safetensors"))
+    out = train(load_config("finetune", TrainConfig, [
+        *FAST, f"dataset_dir={dataset}", "init_from=", f"policy.pretrained_dir={stock}", "steps=2",
+        "checkpoint_every=2", "lora.r=4", "lora.alpha=8", f"output_dir={tmp_path / 'ft'}"]))
+    tuned = dict(load_policy(out, device="cpu").policy.named_parameters())
+    frozen = [n for n in tuned if "vision_tower" in n and n.endswith("weight")]
+    assert frozen  # outside the LoRA targets: the pretrained weights, not a fresh initialisation
+    for name in frozen[:3]:
+        assert torch.equal(tuned[name], base.state_dict()[name]), name
+
+
 def test_pi05_variant_builds_on_meta_with_lora():
     from policy_helpers import FEATURES
 
