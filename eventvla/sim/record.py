@@ -27,7 +27,7 @@ import numpy as np
 from eventvla.errors import UsageError
 from eventvla.sim.logs import EPOCH_NS, Message, is_complete, read_metadata, write_bag, write_mcap
 from eventvla.sim.scene import CONDITIONS, CONTROL_HZ, LAYOUTS, TASKS
-from eventvla.sim.teleop import REACTION_DELAY_S
+from eventvla.sim.teleop import MOVED_HAND_SIDES, REACTION_DELAY_S
 
 FORMATS = ("mcap", "bag", "both")
 
@@ -92,6 +92,8 @@ class RecordConfig:
         layout: ``default``, ``wide`` (wider, mirrored) or ``scatter`` (anywhere; the base corpus).
         jpeg_quality: JPEG quality of the compressed images (0..100).
         reaction_delay_s: The scripted operator's reaction delay.
+        moved_hand_side: How the operator passes a hand moved into its path: ``swerve`` (the side
+            its path already runs) or ``glance`` (the standing hand's rule, readable from one frame).
         time_limit_s: Longest episode (s of sim time).
         stamp_jitter_ms: Standard deviation of the header stamp jitter (clipped at 3 sigma).
         dart: DART-style corrective noise (off by default): see :class:`DartNoise`.
@@ -110,6 +112,7 @@ class RecordConfig:
     layout: str = "default"
     jpeg_quality: int = 90
     reaction_delay_s: float = REACTION_DELAY_S
+    moved_hand_side: str = "swerve"
     time_limit_s: float = 12.0
     stamp_jitter_ms: float = 2.0
     dart: DartNoise = field(default_factory=DartNoise)
@@ -149,6 +152,7 @@ def validate(cfg: RecordConfig) -> None:
                ">= 0 per condition"),
               ("start_method", cfg.start_method in ("spawn", "forkserver"), "spawn or forkserver"),
               ("reaction_delay_s", cfg.reaction_delay_s >= 0, ">= 0"),
+              ("moved_hand_side", cfg.moved_hand_side in MOVED_HAND_SIDES, f"one of {MOVED_HAND_SIDES}"),
               ("dart.sigma_m", 0 <= cfg.dart.sigma_m <= 0.05, "0..0.05 m"),
               ("dart.tau_s", cfg.dart.tau_s > 0, "> 0 s")]
     for key, ok, expected in checks:
@@ -217,7 +221,8 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
 
     world = _world(wcfg)
     obs = world.reset(wcfg)
-    teleop = ScriptedTeleop(world, reaction_delay_s=cfg.reaction_delay_s, seed=job.seed)
+    teleop = ScriptedTeleop(world, reaction_delay_s=cfg.reaction_delay_s, seed=job.seed,
+                            moved_hand_side=cfg.moved_hand_side)
     info["instruction"] = obs.instruction
     msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
     n_events, last_cmd = 0, None

@@ -26,6 +26,9 @@ from eventvla.sim.world import Observation, World
 _DT = 1.0 / CONTROL_HZ
 #: The scripted operator's perception delay (s): the recorder's and the expert chunk source's default.
 REACTION_DELAY_S = 0.3
+#: How the operator picks the side to pass a hand that moved into its path (``ScriptedTeleop(moved_hand_side=)``):
+#: ``swerve``, the side the path already runs; ``glance``, the standing hand's rule (in front, or left).
+MOVED_HAND_SIDES = ("swerve", "glance")
 
 
 def _pass_side(obstacle: np.ndarray, normal: np.ndarray, offset: float,
@@ -37,8 +40,11 @@ def _pass_side(obstacle: np.ndarray, normal: np.ndarray, offset: float,
     (smaller x). A rule that hangs on the centimetres by which the hand sits off the straight path
     makes the demonstrations bimodal, and a cloned policy averages the two modes into the hand. A
     hand that moves into the path (``path_offset``: the path's closest point minus the hand) is
-    passed on the side the path already runs, as a person swerves. Either way the other side is
-    taken only when the first leaves the workspace.
+    passed on the side the path already runs, as a person swerves; the hand is put on the gripper's
+    heading, so that side hangs on centimetres too and a cloned policy's mean goes into the hand
+    (``ScriptedTeleop(moved_hand_side="glance")`` passes it by the standing hand's rule instead, by
+    passing no ``path_offset``). Either way the other side is taken only when the first leaves the
+    workspace.
     """
     if path_offset is None:
         side = -np.sign(normal[1]) if abs(normal[1]) >= 0.35 else -np.sign(normal[0])
@@ -58,16 +64,22 @@ class ScriptedTeleop:
         world: The world it operates; only its scene snapshot is read (through the delay).
         reaction_delay_s: Perception delay (s); rounded to whole control steps.
         seed: Per-episode variation of speed, acceleration, heights, clearance and dwell times.
+        moved_hand_side: How a hand moved into the path is passed: ``swerve`` (the side the path
+            already runs) or ``glance`` (the standing hand's rule): :func:`_pass_side`.
 
     Attributes:
         plan_log: ``(t, waypoint xyz, phase)`` per control step: the plan the command follows.
         phase: Current phase name.
     """
 
-    def __init__(self, world: World, reaction_delay_s: float = REACTION_DELAY_S, seed: int = 0):
+    def __init__(self, world: World, reaction_delay_s: float = REACTION_DELAY_S, seed: int = 0,
+                 moved_hand_side: str = "swerve"):
         if reaction_delay_s < 0:
             raise ValueError(f"reaction_delay_s={reaction_delay_s}: expected >= 0")
+        if moved_hand_side not in MOVED_HAND_SIDES:
+            raise ValueError(f"moved_hand_side={moved_hand_side!r}: expected one of {MOVED_HAND_SIDES}")
         self.world = world
+        self.moved_hand_side = moved_hand_side
         self.delay_steps = int(round(reaction_delay_s * CONTROL_HZ))
         rng = np.random.default_rng([seed, 7919])
         self.rng = rng
@@ -208,8 +220,8 @@ class ScriptedTeleop:
         key = (round(float(obstacle[0]), 2), round(float(obstacle[1]), 2))
         if self._side is None or self._side[0] != key:
             standing = bool(np.linalg.norm(obstacle - self.world.layout.obstacle_xy[:2]) < 1e-6)
-            self._side = (key, _pass_side(obstacle, normal, self.clearance * 1.3,
-                                          None if standing else closest - obstacle))
+            glance = standing or self.moved_hand_side == "glance"
+            self._side = (key, _pass_side(obstacle, normal, self.clearance * 1.3, None if glance else closest - obstacle))
         via_xy = obstacle + self._side[1] * normal * self.clearance * 1.3
         via = np.array([via_xy[0], via_xy[1], goal[2]])
         # Near a hand in the way people slow down: brake as if the goal were close.

@@ -20,6 +20,8 @@ def test_record_cli_writes_the_layout_and_reports_success(tmp_path):
 def test_record_cli_bad_value_is_a_user_error(tmp_path):
     result = CliRunner().invoke(app, ["sim", "record", "-o", str(tmp_path), "format=zip"])
     assert result.exit_code == 2 and "format" in result.output
+    result = CliRunner().invoke(app, ["sim", "record", "-o", str(tmp_path), "moved_hand_side=left"])
+    assert result.exit_code == 2 and "'moved_hand_side': 'left', expected one of ('swerve', 'glance')" in result.output
 
 
 def test_base_corpus_preset_composes():

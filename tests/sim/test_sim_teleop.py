@@ -80,6 +80,36 @@ def test_a_standing_hand_is_always_passed_on_the_same_side(teleop_episode, layou
         assert max(offsets) < -0.05, offsets
 
 
+def _moved_hand_offsets_y(world, observations):
+    """For each hand moved into the path: how far in y the gripper passes it at its closest."""
+    ts = np.array([o.t for o in observations])
+    xy = np.array([o.state[:2] for o in observations])
+    moves = [p for p in world.perturbations if p.kind == "obstacle_moved"]
+    offsets = []
+    for move, after in zip(moves, [*moves[1:], None], strict=True):
+        window = (ts >= move.t) & (ts <= (after.t if after else ts[-1]))
+        hand = np.asarray(move.details["to"])
+        closest = int(np.argmin(np.linalg.norm(xy[window] - hand, axis=1)))
+        offsets.append(float(xy[window][closest, 1] - hand[1]))
+    return offsets
+
+
+def test_moved_hand_side_glance_passes_a_moved_hand_by_the_standing_hands_rule(teleop_episode):
+    # Left-to-right paths (the default layout): the standing hand's rule passes in front (smaller y).
+    # "swerve" (the default) takes the side the path already runs, which for a hand put on the
+    # gripper's heading splits the episodes between the two sides.
+    sides = {}
+    for rule in ("swerve", "glance"):
+        firsts = []
+        for seed in range(41, 48):
+            w, _, obs = teleop_episode("pick_place", "dynamic", seed, moved_hand_side=rule)
+            assert w.stages()["full"] and not w.obstacle_contact, (rule, seed)
+            firsts.append(_moved_hand_offsets_y(w, obs)[0])
+        sides[rule] = np.sign(firsts)
+    assert (sides["glance"] < 0).all(), sides
+    assert (sides["swerve"] > 0).any() and (sides["swerve"] < 0).any(), sides
+
+
 def test_scatter_layouts_cover_the_table_and_stay_doable():
     from eventvla.sim.scene import sample_layout
 
