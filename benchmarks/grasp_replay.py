@@ -20,12 +20,9 @@ offset_mm_median {picked, missed}, offset_mm_p90 {...}}}.
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
-
-from eventvla.io import atomic_write_text
+from _records import add_arguments, per_method
 
 
 def replay_trial(record: dict) -> dict:
@@ -72,24 +69,9 @@ def summarise(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--bench", required=True, help="a benchmark's output folder (trials/<method>/<setting>/)")
-    parser.add_argument("--methods", nargs="+", default=["gap0", "gap45"])
-    parser.add_argument("--setting", default="static_obstacle", help="a static pick_place setting")
-    parser.add_argument("--out", default="", help="also write the JSON here")
+    add_arguments(parser, "static_obstacle", "a static pick_place setting")
     args = parser.parse_args(argv)
-    result = {}
-    for method in args.methods:
-        folder = Path(args.bench) / "trials" / method / args.setting
-        files = sorted(folder.glob("trial_*.json"))
-        if not files:
-            raise SystemExit(f"{folder}: no trial_*.json (methods run there: "
-                             f"{sorted(p.name for p in (Path(args.bench) / 'trials').glob('*'))})")
-        result[method] = summarise([replay_trial(json.loads(f.read_text())) for f in files])
-    text = json.dumps(result, indent=1)
-    if args.out:
-        atomic_write_text(args.out, text + "\n")
-    print(text)
-    return result
+    return per_method(args, lambda records: summarise([replay_trial(r) for r in records]))
 
 
 if __name__ == "__main__":

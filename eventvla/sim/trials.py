@@ -104,6 +104,20 @@ def trial_path(root: Path | str, method: str, setting: str, trial: int, ext: str
     return Path(root) / method / setting / f"trial_{trial:04d}.{ext}"
 
 
+def trial_records(bench_dir: Path | str, method: str, setting: str) -> list[dict]:
+    """The trial records a benchmark wrote for one cell (``<bench_dir>/trials/<method>/<setting>/``), in order.
+
+    Raises:
+        FileNotFoundError: none there (the message names the folder and the methods that did run).
+    """
+    trials = Path(bench_dir) / "trials"
+    files = sorted((trials / method / setting).glob("trial_*.json"))
+    if not files:
+        raise FileNotFoundError(f"{trials / method / setting}: no trial_*.json (methods run there: "
+                                f"{sorted(p.name for p in trials.glob('*'))})")
+    return [json.loads(f.read_text()) for f in files]
+
+
 def bundle_meta(cfg: TrialSettings) -> dict:
     """The bundle's ``bundle.json`` (no model load)."""
     meta_path = Path(cfg.bundle_dir) / "bundle.json"

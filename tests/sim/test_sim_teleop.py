@@ -86,7 +86,8 @@ def _moved_hand_offsets_y(world, observations):
     xy = np.array([o.state[:2] for o in observations])
     moves = [p for p in world.perturbations if p.kind == "obstacle_moved"]
     offsets = []
-    for move, after in zip(moves, [*moves[1:], None], strict=True):
+    for i, move in enumerate(moves):
+        after = moves[i + 1] if i + 1 < len(moves) else None
         window = (ts >= move.t) & (ts <= (after.t if after else ts[-1]))
         hand = np.asarray(move.details["to"])
         closest = int(np.argmin(np.linalg.norm(xy[window] - hand, axis=1)))
