@@ -229,7 +229,6 @@ def train(cfg: TrainConfig) -> Path:
         raise TrainError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
     if not cfg.resume:
         (out / RUN_CONFIG).unlink(missing_ok=True)  # starting over: the folder's earlier run is not this one
-    ensure_same_run(out, to_dict(cfg), ignore=RESUMABLE_FIELDS, error=TrainError)
     if cfg.normalization not in NORMALIZATION:
         raise TrainError(f"normalization={cfg.normalization!r}, expected one of {NORMALIZATION}")
     if cfg.normalization == "base" and not cfg.init_from:
@@ -251,6 +250,8 @@ def train(cfg: TrainConfig) -> Path:
                 raise TrainError(f"init_from={cfg.init_from}: the base was trained with policy.{name}={theirs}, "
                                  f"the config says policy.{name}={ours}; the fine-tune keeps the base's "
                                  f"architecture, so set policy.{name}={theirs} (or train a base with {ours})")
+    # recorded after the checks above, so that a refused config leaves nothing that blocks the corrected rerun
+    ensure_same_run(out, to_dict(cfg), ignore=RESUMABLE_FIELDS, error=TrainError)
     accelerator = Accelerator(cpu=cfg.policy.device == "cpu", mixed_precision=cfg.mixed_precision,
                               dataloader_config=DataLoaderConfiguration(use_seedable_sampler=True))
     seed_everything(cfg.seed + accelerator.process_index)

@@ -156,7 +156,7 @@ def test_finetune_with_another_architecture_than_the_base_fails_clearly(trained,
     with pytest.raises(TrainError, match=f"trained with policy.image_size={size}, the config says policy.image_size=84"):
         train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"init_from={base}",
                                                     "policy.image_size=84", f"output_dir={tmp_path / 'f'}"]))
-    assert not (tmp_path / "f" / "final").exists()
+    assert not (tmp_path / "f").exists() or not any((tmp_path / "f").iterdir())  # nothing blocks the corrected rerun
 
 
 def test_finetune_from_a_lerobot_checkpoint_through_pretrained_dir(trained, dataset, tmp_path):
