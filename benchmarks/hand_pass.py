@@ -22,7 +22,8 @@ import argparse
 import numpy as np
 from _records import add_arguments, per_method
 
-CONTROL_HZ = 30.0
+from eventvla.sim.scene import CONTROL_HZ
+
 WINDOW_S = 3.0
 
 
@@ -31,7 +32,7 @@ def closest_approaches(record: dict) -> list[float]:
     if record.get("task") != "pick_place":
         raise SystemExit(f"trial {record.get('setting')}/{record.get('trial')}: task {record.get('task')!r}, "
                          "expected pick_place (the hand moves only there)")
-    xy = np.asarray(record["actions"], dtype=np.float64)[:, :2]
+    xy = np.asarray(record["actions"], dtype=np.float64).reshape(-1, 4)[:, :2]  # (no actions: no approach)
     moves = [p for p in record["perturbations"] if p["kind"] == "obstacle_moved"]
     out = []
     for i, move in enumerate(moves):

@@ -27,8 +27,13 @@ TOK=$PWD/eventvla/policy/assets/tiny_tokenizer  # PaliGemma's tokenizer is gated
 read -r FULL_V SHALLOW_V <<< "${FULLSIZE_VARIANTS:-pi05 pi05_shallow}"
 # pi05's preset, run on this CPU: float32, no autocast, the stand-in tokenizer.
 POLICY=(policy=pi05 policy.dtype=float32 policy.device=cpu policy.tokenizer_dir="$TOK" mixed_precision=no)
-FULL=("${POLICY[@]}" policy.variant="$FULL_V")
-SHALLOW=("${POLICY[@]}" policy.variant="$SHALLOW_V")
+# A fine-tune keeps its base's sizes: benchmarks/fullsize_cpu.py builds the stock variants at pi05's, the
+# others (the test's tiny) at the tiny preset's.
+sizes() { [[ $1 == pi05* ]] || echo "policy.image_size=56 policy.tokenizer_max_length=64"; }
+# shellcheck disable=SC2046  # the sizes are two plain overrides, split on purpose
+FULL=("${POLICY[@]}" policy.variant="$FULL_V" $(sizes "$FULL_V"))
+# shellcheck disable=SC2046
+SHALLOW=("${POLICY[@]}" policy.variant="$SHALLOW_V" $(sizes "$SHALLOW_V"))
 TRAIN=(batch_size=1 gradient_checkpointing=true normalization=dataset cache_in_memory=true optim.warmup_steps=0
        log_every=1)
 

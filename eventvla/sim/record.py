@@ -297,7 +297,7 @@ def record_job(cfg: RecordConfig, job: Job) -> dict:
 def _outcome(summary: dict, cfg: RecordConfig) -> dict[str, str]:
     return {"stages": json.dumps(summary["stages"], sort_keys=True), "duration_s": str(summary["duration_s"]),
             "perturbations": str(len(summary["perturbations"])), "image_size": str(cfg.image_size),
-            "layout": cfg.layout, "reaction_delay_s": str(cfg.reaction_delay_s),
+            "layout": cfg.layout, "reaction_delay_s": str(cfg.reaction_delay_s), "moved_hand_side": cfg.moved_hand_side,
             "dart_sigma_m": str(cfg.dart.sigma_m), "dart_tau_s": str(cfg.dart.tau_s)}
 
 

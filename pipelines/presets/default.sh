@@ -6,7 +6,7 @@ IMPORT=(use_videos=false)  # PNG frames: training decodes them far faster than A
 # conf/train_base.yaml (10000 steps, every episode, the auxiliary loss at 0.2) with 84 px policy images:
 # the 64 px frames upsampled to 36 patches a camera instead of 16 (docs/results.md, issue 26's 84 px point)
 TRAIN_BASE=(policy.image_size=84)
-# the fine-tune at a third of conf/finetune.yaml's learning rate: it keeps more of the base's re-planning on
+# the fine-tune at a third of the default learning rate (optim.lr 1e-3): it keeps more of the base's re-planning on
 # Task 2 (docs/results.md, issue 26's lighter fine-tunes); the image size is the base's (a fine-tune keeps it)
 FINETUNE=(steps=600 checkpoint_every=200 policy.image_size=84 optim.lr=0.0003)
 EVENTS=(batch_size=32 "label_dims=[x,y]")  # the label on the table-plane path: docs/events.md, "Event labels"
