@@ -27,13 +27,14 @@ TOK=$PWD/eventvla/policy/assets/tiny_tokenizer  # PaliGemma's tokenizer is gated
 read -r FULL_V SHALLOW_V <<< "${FULLSIZE_VARIANTS:-pi05 pi05_shallow}"
 # pi05's preset, run on this CPU: float32, no autocast, the stand-in tokenizer.
 POLICY=(policy=pi05 policy.dtype=float32 policy.device=cpu policy.tokenizer_dir="$TOK" mixed_precision=no)
-# A fine-tune keeps its base's sizes: benchmarks/fullsize_cpu.py builds the stock variants at pi05's, the
-# others (the test's tiny) at the tiny preset's.
-sizes() { [[ $1 == pi05* ]] || echo "policy.image_size=56 policy.tokenizer_max_length=64"; }
-# shellcheck disable=SC2046  # the sizes are two plain overrides, split on purpose
-FULL=("${POLICY[@]}" policy.variant="$FULL_V" $(sizes "$FULL_V"))
-# shellcheck disable=SC2046
-SHALLOW=("${POLICY[@]}" policy.variant="$SHALLOW_V" $(sizes "$SHALLOW_V"))
+FULL=("${POLICY[@]}" policy.variant="$FULL_V")
+SHALLOW=("${POLICY[@]}" policy.variant="$SHALLOW_V")
+# A fine-tune keeps its base's sizes (pi05's for the stock variants, the tiny preset's for the test's tiny):
+# the overrides read from the checkpoint benchmarks/fullsize_cpu.py built, so that its rule is the only one.
+base_sizes() {
+  $PY -c 'import json, sys; c = json.load(open(sys.argv[1]))["policy_config"]
+print("policy.image_size=%d policy.tokenizer_max_length=%d" % (c["image_size"], c["tokenizer_max_length"]))' "$1/eventvla.json"
+}
 TRAIN=(batch_size=1 gradient_checkpointing=true normalization=dataset cache_in_memory=true optim.warmup_steps=0
        log_every=1)
 
@@ -43,13 +44,17 @@ stage import "$RUN/dataset/_SUCCESS" $EV import-logs use_videos=false workers=1 
   output_dir="$RUN/dataset"
 stage base-pi05 "$RUN/pi05/base.json" $PY benchmarks/fullsize_cpu.py base --variant "$FULL_V" --dataset "$RUN/dataset" \
   --out "$RUN/pi05"
-stage finetune-pi05 "$RUN/finetune_pi05/_SUCCESS" $EV finetune "${FULL[@]}" "${TRAIN[@]}" steps=2 checkpoint_every=1 \
+# shellcheck disable=SC2046  # base_sizes prints two plain overrides, split on purpose
+stage finetune-pi05 "$RUN/finetune_pi05/_SUCCESS" $EV finetune "${FULL[@]}" $(base_sizes "$RUN/pi05/base") "${TRAIN[@]}" \
+  steps=2 checkpoint_every=1 \
   dataset_dir="$RUN/dataset" init_from="$RUN/pi05/base" output_dir="$RUN/finetune_pi05"
 stage base-shallow "$RUN/pi05_shallow/base.json" $PY benchmarks/fullsize_cpu.py base --variant "$SHALLOW_V" \
   --dataset "$RUN/dataset" --out "$RUN/pi05_shallow"
 stage activations "$RUN/activations.json" $PY benchmarks/fullsize_cpu.py activations \
   --checkpoint "$RUN/pi05_shallow/base" --dataset "$RUN/dataset" --out "$RUN/activations.json"
-stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${SHALLOW[@]}" "${TRAIN[@]}" steps=4 checkpoint_every=2 \
+# shellcheck disable=SC2046
+stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${SHALLOW[@]}" $(base_sizes "$RUN/pi05_shallow/base") "${TRAIN[@]}" \
+  steps=4 checkpoint_every=2 \
   dataset_dir="$RUN/dataset" init_from="$RUN/pi05_shallow/base" output_dir="$RUN/finetune"
 stage build-events "$RUN/events/_SUCCESS" $EV build-events batch_size=4 "label_dims=[x,y]" dataset_dir="$RUN/dataset" \
   checkpoint="$RUN/finetune/final" output_dir="$RUN/events"
