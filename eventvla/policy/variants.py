@@ -104,6 +104,15 @@ VARIANTS: dict[str, VariantSpec] = {
         vision=VisionSizes(hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4),
         vocab_size=1024,
     ),
+    # ``small`` twice as deep, with twice its MLP and SigLIP widths (2.5 M parameters, 6.6x ``tiny``):
+    # issue 38's capacity point, the VLM's room for both the scene read-out and the skill.
+    "medium": VariantSpec(
+        name="medium",
+        vlm=GemmaSizes(width=128, depth=4, mlp_dim=512, head_dim=16),
+        expert=GemmaSizes(width=64, depth=4, mlp_dim=256, head_dim=16),
+        vision=VisionSizes(hidden_size=128, intermediate_size=512, num_hidden_layers=4, num_attention_heads=4),
+        vocab_size=1024,
+    ),
     # lerobot's stock pi05 (openpi gemma_2b / gemma_300m, SigLIP so400m/14, PaliGemma vocabulary).
     "pi05": VariantSpec(
         name="pi05",
@@ -159,6 +168,10 @@ class PolicyConfig:
             model.safetensors, downloaded beforehand); empty builds random weights.
         tokenizer_dir: Local tokenizer directory; empty uses the shipped tiny tokenizer (``tiny``).
             ``pi05`` needs the PaliGemma tokenizer directory (downloaded beforehand).
+        attention: The VLM's and the expert's attention kernel: ``eager`` (lerobot's own), ``sdpa``
+            (``torch.nn.functional.scaled_dot_product_attention``, the same outputs within 1e-5 in
+            float32) or ``auto`` (``sdpa`` in float32, ``eager`` in bfloat16); a runtime choice, not
+            part of the architecture (``eventvla.policy.adapter.attention``).
     """
 
     variant: str = "tiny"
@@ -171,3 +184,4 @@ class PolicyConfig:
     device: str = "auto"
     pretrained_dir: str = ""
     tokenizer_dir: str = ""
+    attention: str = "auto"

@@ -24,6 +24,7 @@ from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LAN
 from torch.nn import functional as F  # noqa: N812
 
 from eventvla.images import to_chw_float
+from eventvla.policy.adapter.attention import resolve_attention, use_attention
 from eventvla.policy.adapter.batches import ABS_ACTION_STATS, PolicyBatch, _as_tensor_stats, _make_processors
 from eventvla.policy.adapter.features import (
     ChunkOutput,
@@ -56,6 +57,7 @@ class PolicyHandle:
                  tokenizer_dir: Path | None, metadata: dict | None = None, rtc_config: RTCConfig | None = None):
         self.policy, self.spec, self.pcfg = policy, spec, pcfg
         self.config: PI05Config = policy.config
+        use_attention(policy, resolve_attention(pcfg.attention, pcfg.dtype))
         self.stats = stats
         self.tokenizer_dir = Path(tokenizer_dir) if tokenizer_dir else None
         self.metadata = dict(metadata or {})
