@@ -170,3 +170,35 @@ def batch_for_policy(item_batch: dict[str, Any], cameras: tuple[str, ...]) -> di
     """
     keep = (*cameras, STATE, ACTION, f"{ACTION}_is_pad", TASK)
     return {k: item_batch[k] for k in keep if k in item_batch}
+
+
+class Rehearsal:
+    """Frames of another dataset (the base corpus) mixed into every training batch: ``count`` of them,
+    drawn with a generator seeded by ``(seed, step)``, so a resumed run draws what the uninterrupted
+    one would have, with no sampler state to save.
+
+    Usage:
+        rehearsal = Rehearsal(open_dataset(base_corpus, episodes, 50), count=8, seed=0)
+        raw = rehearsal.mix(raw, step)
+    """
+
+    def __init__(self, dataset, count: int, seed: int):
+        self.dataset, self.count, self.seed = dataset, int(count), int(seed)
+
+    def mix(self, batch: dict[str, Any], step: int) -> dict[str, Any]:
+        """``batch`` (a collated dict) with ``count`` rehearsal frames appended along the batch axis.
+
+        Raises:
+            ValueError: the rehearsal frames lack keys of ``batch`` (datasets of other features).
+        """
+        import torch
+        from torch.utils.data import default_collate
+
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + int(step))
+        picks = torch.randint(len(self.dataset), (self.count,), generator=g).tolist()
+        extra = default_collate([self.dataset[i] for i in picks])
+        missing = sorted(set(batch) - set(extra))
+        if missing:
+            raise ValueError(f"rehearsal frames have no {missing} (the fine-tune's dataset has them)")
+        return {k: torch.cat([v, extra[k].to(v.dtype)]) if isinstance(v, torch.Tensor) else list(v) + list(extra[k])
+                for k, v in batch.items()}

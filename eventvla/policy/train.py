@@ -79,6 +79,22 @@ class OptimSettings:
 
 
 @dataclass(frozen=True)
+class RehearsalSettings:
+    """Off the paper's protocol (which fine-tunes on the static demonstrations only): mix frames of the
+    base's own corpus into every fine-tune batch, so that the fine-tune rehearses the base's skills.
+
+    Attributes:
+        dataset_dir: The dataset to rehearse (the base corpus); empty = off.
+        share: Fraction of each batch drawn from it (``round(share * batch_size)`` frames, at least 1).
+        episodes: Which of its episodes: ``static``, ``dynamic`` or ``all``.
+    """
+
+    dataset_dir: str = ""
+    share: float = 0.25
+    episodes: str = "all"
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run (``conf/train_base.yaml``, ``conf/finetune.yaml``).
 
@@ -118,6 +134,8 @@ class TrainConfig:
         aux: Privileged auxiliary supervision (off by default): regress ``aux.feature`` (the sim's
             scene state) from the vision tokens through a head outside the policy; off, with a
             message, when the dataset has no such feature (:mod:`eventvla.policy.auxiliary`).
+        rehearsal: Off the paper's protocol, off by default: base-corpus frames mixed into every batch
+            (:class:`RehearsalSettings`).
     """
 
     dataset_dir: str = "runs/sim/dataset"
@@ -146,6 +164,7 @@ class TrainConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
+    rehearsal: RehearsalSettings = field(default_factory=RehearsalSettings)
 
 
 def finetune(cfg: TrainConfig) -> Path:
@@ -265,6 +284,7 @@ def train(cfg: TrainConfig) -> Path:
         raise TrainError(f"dataset_dir={cfg.dataset_dir}: {err}") from err
     stats = policy_stats(dataset, cfg.policy.chunk_size, cfg.policy.use_relative_actions)
     features = dataset.meta.features
+    rehearsal = _open_rehearsal(cfg, features)
 
     device = str(accelerator.device)
     try:
@@ -306,7 +326,8 @@ def train(cfg: TrainConfig) -> Path:
     optimizer = torch.optim.AdamW(params, lr=o.lr, betas=(o.beta1, o.beta2), eps=o.eps, weight_decay=o.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(o.warmup_steps, cfg.steps, o.final_lr_ratio))
     items = balanced_by_task(dataset, tasks) if cfg.balance_tasks else dataset
-    loader = torch.utils.data.DataLoader(items, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
+    own_batch = cfg.batch_size - (rehearsal.count if rehearsal is not None else 0)
+    loader = torch.utils.data.DataLoader(items, batch_size=own_batch, shuffle=True, drop_last=True,
                                          num_workers=cfg.num_workers,
                                          generator=torch.Generator().manual_seed(cfg.seed))
     if len(loader) == 0:
@@ -326,6 +347,9 @@ def train(cfg: TrainConfig) -> Path:
                 "trainable_parameters": sum(p.numel() for p in params),
                 "total_parameters": handle.num_parameters(), "resumed_from_step": step,
                 "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px},
+                "rehearsal": ({"dataset_root": str(Path(cfg.rehearsal.dataset_dir).resolve()),
+                               "frames_per_batch": rehearsal.count, "frames": len(rehearsal.dataset)}
+                              if rehearsal is not None else None),
                 "aux": ({"feature": cfg.aux.feature, "weight": cfg.aux.weight, "names": aux.names,
                          "head_parameters": sum(p.numel() for p in aux.head.parameters())}
                         if aux is not None else {"off": aux_off})}
@@ -345,6 +369,8 @@ def train(cfg: TrainConfig) -> Path:
         batches = accelerator.skip_first_batches(loader, skip) if skip else loader
         for raw in batches:
             seen.update(int(e) for e in raw["episode_index"].tolist())
+            if rehearsal is not None:
+                raw = rehearsal.mix(raw, step)
             batch = handle.preprocess(augment(batch_for_policy(raw, handle.cameras), handle.cameras))
             with accelerator.accumulate(model):
                 # the vision tokens are kept (with their graph) only for the auxiliary loss
@@ -396,6 +422,37 @@ def train(cfg: TrainConfig) -> Path:
             save_resolved(cfg, tmp)
         mark_done(out, {"final": "final", "steps": step, "seed": cfg.seed})
     return final
+
+
+def _open_rehearsal(cfg: TrainConfig, features: dict):
+    """The :class:`eventvla.policy.data.Rehearsal` of ``cfg.rehearsal`` (None when off).
+
+    Raises:
+        TrainError: a share outside (0, 1), a dataset that cannot be read, or one of other features.
+    """
+    from eventvla.policy.data import Rehearsal, open_dataset, select_episodes
+
+    r = cfg.rehearsal
+    if not r.dataset_dir:
+        return None
+    if not 0 < r.share < 1:
+        raise TrainError(f"rehearsal.share={r.share}: expected a fraction of the batch in (0, 1)")
+    count = max(1, round(r.share * cfg.batch_size))
+    if count >= cfg.batch_size:
+        raise TrainError(f"rehearsal.share={r.share} of batch_size={cfg.batch_size} leaves no frame of dataset_dir")
+    try:
+        episodes = select_episodes(r.dataset_dir, r.episodes)
+        dataset = open_dataset(r.dataset_dir, episodes, cfg.policy.chunk_size, in_memory=cfg.cache_in_memory)
+    except (FileNotFoundError, ValueError) as err:
+        raise TrainError(f"rehearsal.dataset_dir={r.dataset_dir}: {err}") from err
+    theirs = dataset.meta.features
+    differ = sorted(k for k in set(features) | set(theirs)
+                    if k.startswith(("observation.", "action")) and
+                    tuple(features.get(k, {}).get("shape", ())) != tuple(theirs.get(k, {}).get("shape", ())))
+    if differ:
+        raise TrainError(f"rehearsal.dataset_dir={r.dataset_dir}: features {differ} differ from "
+                         f"dataset_dir={cfg.dataset_dir}'s; rehearse a dataset of the same robot and cameras")
+    return Rehearsal(dataset, count, cfg.seed)
 
 
 def _feature_mismatch(handle, features: dict) -> str:

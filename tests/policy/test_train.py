@@ -11,7 +11,7 @@ import torch
 from eventvla.config import load_config
 from eventvla.episodes import read_episode_infos
 from eventvla.policy.adapter import load_policy
-from eventvla.policy.train import TrainConfig, train
+from eventvla.policy.train import TrainConfig, TrainError, train
 
 HERE = Path(__file__).resolve().parent
 FAST = ["policy.device=cpu", "batch_size=4", "log_every=1", "num_workers=0"]
@@ -326,3 +326,31 @@ def test_pi05_shallow_keeps_every_stock_width_and_only_drops_layers():
     assert {tuple(p.shape) for p in small.policy.parameters()} <= full_shapes  # no new tensor shape
     assert small.feature_shape == full.feature_shape == (2, 256, 2048)
     assert small.num_parameters() < 0.45 * full.num_parameters()  # 1.6 B: the embedding and lm_head stay
+
+
+def test_rehearsal_mixes_seeded_base_frames_into_every_batch(dataset, tmp_path):
+    from eventvla.policy.data import Rehearsal, open_dataset, select_episodes
+
+    source = open_dataset(dataset, select_episodes(dataset, "dynamic"), 50)
+    rehearsal = Rehearsal(source, count=2, seed=3)
+    own = torch.utils.data.default_collate([source[0], source[1]])
+    mixed, again, later = rehearsal.mix(own, 7), rehearsal.mix(own, 7), rehearsal.mix(own, 8)
+    assert len(mixed["task"]) == 4 and mixed["action"].shape[0] == 4
+    torch.testing.assert_close(mixed["action"][:2], own["action"])  # the batch's own frames first
+    assert torch.equal(mixed["index"], again["index"])  # the step seeds the draw: a resume draws the same
+    assert not torch.equal(mixed["index"][2:], later["index"][2:])
+    dynamic = {e.episode_index for e in read_episode_infos(dataset) if e.condition == "dynamic"}
+    assert set(mixed["episode_index"][2:].tolist()) <= dynamic
+
+    base = tmp_path / "base"
+    train(load_config("train_base", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"output_dir={base}",
+                                                  "steps=1", "checkpoint_every=1", "episodes=all"]))
+    final = train(load_config("finetune", TrainConfig, [
+        *FAST, f"dataset_dir={dataset}", f"init_from={base}", f"output_dir={tmp_path / 'ft'}", "steps=1",
+        "checkpoint_every=1", f"rehearsal.dataset_dir={dataset}", "rehearsal.episodes=dynamic", "rehearsal.share=0.5"]))
+    record = json.loads((final / "eventvla.json").read_text())["training"]["rehearsal"]
+    assert record["frames_per_batch"] == 2 and record["frames"] == len(source)
+    with pytest.raises(TrainError, match=r"rehearsal.share=1.5"):
+        train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"init_from={base}",
+                                                    f"output_dir={tmp_path / 'bad'}", f"rehearsal.dataset_dir={dataset}",
+                                                    "rehearsal.share=1.5"]))
