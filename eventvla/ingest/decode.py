@@ -99,6 +99,13 @@ def decode_log(path: Path, cfg: ImportConfig) -> LogResult:
     return result
 
 
+def _image_signature(path: Path, episode: int, topic: str, j: int, m: RawMessage) -> tuple:
+    try:
+        return M.image_signature(m.msg, m.msgtype)
+    except ValueError as err:  # an encoding no camera stream can have (e.g. a damaged format string)
+        raise LogError(str(path), f"topic {topic}: message {j}: {err}", episode) from err
+
+
 def _check_types(path, tm, streams, by_topic) -> None:
     for name, topic in streams.items():
         msgtype = by_topic[topic][0].msgtype
@@ -193,9 +200,9 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
         stamps[name] = stamps_ns[name] * 1e-9  # float seconds for the grid; the columns use the exact ns
         msgs = [msgs[j] for j in order]
         if name in tm.cameras:
-            first = M.image_signature(msgs[0].msg, msgs[0].msgtype)
+            first = _image_signature(path, i, topic, 0, msgs[0])
             for j, m in enumerate(msgs):
-                sig = M.image_signature(m.msg, m.msgtype)
+                sig = _image_signature(path, i, topic, j, m)
                 if sig != first:
                     raise LogError(str(path), f"topic {topic}: image encoding/shape changed mid-log at message "
                                    f"{j}: {first[1:]} -> {sig[1:]}", i)

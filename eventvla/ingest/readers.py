@@ -1,18 +1,24 @@
 """Log readers: ROS 2 MCAP files, ROS 1 bags and rosbag2 folders as one stream of decoded messages.
 
-MCAP files are read by a non-seeking linear scan (``mcap.stream_reader.StreamReader``), chunk by
-chunk with CRCs checked, so that a truncated file still yields every complete chunk and a corrupt
-chunk is skipped; both are reported as loss. Messages are decoded by mcap-ros2-support. ROS 1 bags
-and rosbag2 folders (sqlite3 or mcap storage) are read by ``rosbags.highlevel.AnyReader``.
+Every reader recovers a damaged log the same way (:class:`Recovery`): it reads chunk by chunk, skips
+a chunk that fails to decompress, parse or decode, keeps every complete chunk of a truncated file,
+and reports what was lost in ``Log.loss`` (``import_summary.json`` ``losses``, exit code 3); a file
+it cannot read at all is a :class:`LogError` naming it (exit code 1).
+
+- MCAP files: a non-seeking linear scan (``mcap.stream_reader.StreamReader``) with CRCs checked,
+  messages decoded by mcap-ros2-support (here).
+- ROS 1 bags: chunk by chunk, by the index or, without one, record by record (:mod:`.bag1`).
+- rosbag2 folders: rosbags' AnyReader, checked against metadata.yaml's counts, and the storage
+  files read directly where it falls short or there is no metadata.yaml (:mod:`.rosbag2`).
 
 Usage:
     log = read_log(Path("ep000001.mcap"), topics={"/joint_states", "/camera/front/compressed"})
     for m in log.messages: ...
+    log.loss  # None, or what was lost recovering a damaged log
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,11 +53,15 @@ def find_logs(paths: list[str | Path]) -> list[Path]:
     """Expands files and folders into a sorted list of logs (a rosbag2 folder counts as one log).
 
     Inside a folder, an episode recorded both as ``X.mcap`` and ``X.bag`` (``sim record format=both``)
-    is imported once, from the ``.mcap``; files named explicitly are always imported.
+    is imported once, from the ``.mcap``; files named explicitly are always imported. A folder
+    without metadata.yaml whose storage files rosbag2 named (``<folder>_<N>.mcap``, or ``.db3``
+    files) is one rosbag2 log too, read as ``ros2 bag reindex`` would (:mod:`.rosbag2`).
 
     Raises:
         LogError: a path does not exist or holds no log.
     """
+    from eventvla.ingest.rosbag2 import is_rosbag2_folder
+
     found: list[Path] = []
     for raw in paths:
         p = Path(raw)
@@ -61,13 +71,12 @@ def find_logs(paths: list[str | Path]) -> list[Path]:
             if p.suffix not in LOG_SUFFIXES:
                 raise LogError(str(p), f"not a log: expected a {' or '.join(LOG_SUFFIXES)} file or a rosbag2 folder")
             found.append(p)
-        elif (p / "metadata.yaml").is_file():
+        elif is_rosbag2_folder(p):
             found.append(p)
         else:
-            inner = [q for q in p.rglob("*") if q.is_file() and q.suffix in LOG_SUFFIXES
-                     and not (q.parent / "metadata.yaml").is_file()]
-            inner += [q.parent for q in p.rglob("metadata.yaml")]
-            inner = [q for q in inner if not (q.suffix == ".bag" and q.with_suffix(".mcap") in inner)]
+            folders = [q for q in [p, *p.rglob("*")] if q.is_dir() and is_rosbag2_folder(q)]
+            inner = [q for q in p.rglob("*") if q.is_file() and q.suffix in LOG_SUFFIXES and q.parent not in folders]
+            inner = [q for q in inner if not (q.suffix == ".bag" and q.with_suffix(".mcap") in inner)] + folders
             if not inner:
                 raise LogError(str(p), "folder holds no .mcap, .bag or rosbag2 log")
             found.extend(inner)
@@ -81,58 +90,116 @@ def read_log(path: Path, topics: set[str] | None) -> Log:
         LogError: the log cannot be read at all, or a message cannot be decoded.
     """
     path = Path(path)
-    if path.is_file() and path.suffix == ".mcap":
-        return _read_mcap(path, topics)
-    return _read_rosbags(path, topics)
+    if path.is_dir():
+        from eventvla.ingest.rosbag2 import read_rosbag2
+
+        return read_rosbag2(path, topics)
+    if not path.is_file():
+        raise LogError(str(path), "no such file or folder")
+    if path.suffix == ".bag":
+        from eventvla.ingest.bag1 import read_bag1
+
+        return read_bag1(path, topics)
+    return read_mcap(path, topics)
 
 
-def _read_mcap(path: Path, topics: set[str] | None) -> Log:
-    from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+def describe(err: BaseException) -> str:
+    """``Type: message`` of an exception, on one line."""
+    text = " ".join(str(err).split())
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+@dataclass
+class Recovery:
+    """What a chunk-by-chunk read of one file kept and lost: the loss report every reader shares.
+
+    A chunk (an MCAP chunk, a ROS 1 bag chunk, a block of rows of a rosbag2 sqlite3 table) that fails
+    to decompress, parse or decode is skipped and listed (``corrupt_chunks``); a file that ends inside
+    a record, or was never finished, is ``truncated`` and keeps every complete chunk before that.
+    """
+
+    path: Path
+    size: int  # bytes in the file
+    chunks_ok: int = 0
+    corrupt: list[str] = field(default_factory=list)
+    truncated_at: int | None = None  # where the unusable tail starts (bytes); None: not truncated
+    detail: str = ""
+
+    def skip(self, what: str, why: str) -> None:
+        """Counts the chunk ``what`` as corrupt (``why``: the error) and goes on with the next."""
+        self.corrupt.append(f"{what} ({why})")
+
+    def truncate(self, offset: int, detail: str) -> None:
+        """Marks the file unusable from byte ``offset`` on (``detail``: why)."""
+        self.truncated_at, self.detail = offset, detail
+
+    def loss(self, messages: list[RawMessage]) -> dict[str, Any] | None:
+        """The loss record (``import_summary.json`` ``losses``, without ``source``), None when nothing was lost.
+
+        Raises:
+            LogError: every chunk was corrupt (nothing could be recovered): the first chunk's error.
+        """
+        if self.corrupt and not self.chunks_ok and not messages:
+            raise LogError(str(self.path), f"no readable chunk: {self.corrupt[0]}"
+                           + (f" and {len(self.corrupt) - 1} more" if len(self.corrupt) > 1 else ""))
+        if self.truncated_at is not None:
+            return {"kind": "truncated", "bytes_in_file": self.size,
+                    "bytes_unusable": max(0, self.size - self.truncated_at), "chunks_recovered": self.chunks_ok,
+                    "corrupt_chunks": self.corrupt, "messages_recovered": len(messages),
+                    "last_log_time_s": _last_time(messages), "detail": self.detail}
+        if self.corrupt:
+            return {"kind": "corrupt_chunks", "bytes_in_file": self.size, "chunks_recovered": self.chunks_ok,
+                    "corrupt_chunks": self.corrupt, "messages_recovered": len(messages)}
+        return None
+
+
+def merge_losses(losses: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """One loss record for a log of several files (a split rosbag2 folder): the sums, the corrupt
+    chunks prefixed by their file, and each file's own record under ``files``."""
+    if not losses:
+        return None
+    if len(losses) == 1:
+        (name, loss), = losses.items()
+        return {**loss, "file": name}
+    kinds = {loss["kind"] for loss in losses.values()}
+    return {"kind": "truncated" if "truncated" in kinds else "corrupt_chunks",
+            "bytes_in_file": sum(x["bytes_in_file"] for x in losses.values()),
+            "bytes_unusable": sum(x.get("bytes_unusable", 0) for x in losses.values()),
+            "chunks_recovered": sum(x["chunks_recovered"] for x in losses.values()),
+            "corrupt_chunks": [f"{name}: {c}" for name, x in losses.items() for c in x["corrupt_chunks"]],
+            "messages_recovered": sum(x["messages_recovered"] for x in losses.values()), "files": losses}
+
+
+class DecodeError(Exception):
+    """A message whose bytes the typestore cannot deserialize (in a format without checksums: damage)."""
+
+
+def decoded(deserialize, topic: str, msgtype: str, log_time_ns: int, raw: bytes) -> RawMessage:
+    """``RawMessage`` of ``deserialize(raw, msgtype)``; raises DecodeError naming the topic and time."""
+    try:
+        return RawMessage(topic, msgtype, log_time_ns, deserialize(raw, msgtype))
+    except Exception as err:  # rosbags raises struct, index, unicode and its own errors on bad bytes
+        raise DecodeError(f"topic {topic}: cannot decode a {msgtype} message at log time {log_time_ns} ns: "
+                          f"{describe(err)}") from err
+
+
+def read_mcap(path: Path, topics: set[str] | None) -> Log:
+    """Reads one MCAP file chunk by chunk (CRCs checked): a corrupt chunk is skipped, a truncated file
+    keeps its complete chunks; both are reported in ``Log.loss``.
+
+    Raises:
+        LogError: not an MCAP file, nothing readable, or a message that cannot be decoded.
+    """
+    from mcap.records import Chunk, DataEnd, Footer
     from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
-    from mcap_ros2.decoder import DecoderFactory
 
     size = path.stat().st_size
     if size == 0:
         raise LogError(str(path), "empty file (0 bytes)")
-    schemas: dict[int, Any] = {}
-    channels: dict[int, Any] = {}
-    decoders: dict[int, Any] = {}
-    factory = DecoderFactory()
-    out: list[RawMessage] = []
-    metadata: dict[str, dict[str, str]] = {}
-    bad_chunks: list[str] = []
-    chunks_ok = 0
+    scan = _McapRecords(path, topics)
+    rec = Recovery(path, size)
     complete = False
     last_good_offset = 0
-
-    def on_record(record) -> None:
-        if isinstance(record, Schema):
-            schemas[record.id] = record
-        elif isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            channel = channels.get(record.channel_id)
-            if channel is None:
-                raise LogError(str(path), f"message on unknown channel id {record.channel_id}")
-            if topics is not None and channel.topic not in topics:
-                return
-            schema = schemas.get(channel.schema_id)
-            decoder = decoders.get(channel.id)
-            if decoder is None:
-                decoder = factory.decoder_for(channel.message_encoding, schema)
-                if decoder is None or schema is None:
-                    raise LogError(str(path), f"topic {channel.topic}: cannot decode message encoding "
-                                   f"{channel.message_encoding!r} (schema {getattr(schema, 'name', None)!r})")
-                decoders[channel.id] = decoder
-            try:
-                msg = decoder(record.data)
-            except Exception as err:  # the decoder raises plain struct/index errors on bad CDR
-                raise LogError(str(path), f"topic {channel.topic}: cannot decode a {schema.name} "
-                               f"message at log time {record.log_time} ns: {err}") from err
-            out.append(RawMessage(channel.topic, schema.name, record.log_time, msg))
-        elif isinstance(record, Metadata):
-            metadata[record.name] = dict(record.metadata)
-
     with open(path, "rb") as f:
         reader = StreamReader(f, emit_chunks=True, record_size_limit=size)
         try:
@@ -140,88 +207,85 @@ def _read_mcap(path: Path, topics: set[str] | None) -> Log:
                 if isinstance(record, Chunk):
                     try:
                         inner = breakup_chunk(record, validate_crc=True)
-                    except (CRCValidationError, Exception) as err:  # noqa: B014 (zstd/lz4 raise their own)
+                    except Exception as err:  # noqa: BLE001 (CRCValidationError; zstd/lz4 raise their own)
                         kind = "CRC mismatch" if isinstance(err, CRCValidationError) else type(err).__name__
-                        bad_chunks.append(f"corrupt chunk ({kind}: {err}) holding messages at log time "
-                                          f"{record.message_start_time}..{record.message_end_time} ns")
+                        rec.skip(f"corrupt chunk holding messages at log time {record.message_start_time}.."
+                                 f"{record.message_end_time} ns", f"{kind}: {err}")
                         continue
-                    chunks_ok += 1
+                    rec.chunks_ok += 1
                     for r in inner:
-                        on_record(r)
+                        scan.on_record(r)
                 else:
-                    on_record(record)
+                    scan.on_record(record)
                 last_good_offset = f.tell()
                 if isinstance(record, DataEnd | Footer):
                     complete = True
         except LogError:
             raise
         except Exception as err:  # noqa: BLE001 (a damaged stream raises EndOfFile, struct.error, zstd errors...)
-            if not chunks_ok and not out:
-                raise LogError(str(path), f"not a readable MCAP file ({type(err).__name__}: {err})") from err
+            if not rec.chunks_ok and not scan.out:
+                raise LogError(str(path), f"not a readable MCAP file ({describe(err)})") from err
             # A truncated file ends mid-record: keep every complete chunk read so far.
-            loss = {"kind": "truncated", "bytes_in_file": size, "bytes_unusable": max(0, size - last_good_offset),
-                    "chunks_recovered": chunks_ok, "corrupt_chunks": bad_chunks,
-                    "messages_recovered": len(out), "last_log_time_s": _last_time(out),
-                    "detail": f"file ends inside a record ({type(err).__name__} {err})".strip()}
-            return Log(str(path), out, _types(out, channels, schemas), metadata, loss)
-    loss = None
-    if bad_chunks:
-        loss = {"kind": "corrupt_chunks", "bytes_in_file": size, "chunks_recovered": chunks_ok,
-                "corrupt_chunks": bad_chunks, "messages_recovered": len(out)}
-    elif not complete:
-        loss = {"kind": "truncated", "bytes_in_file": size, "bytes_unusable": 0, "chunks_recovered": chunks_ok,
-                "corrupt_chunks": [], "messages_recovered": len(out), "last_log_time_s": _last_time(out),
-                "detail": "no data end record"}
-    return Log(str(path), out, _types(out, channels, schemas), metadata, loss)
+            rec.truncate(last_good_offset, f"file ends inside a record ({type(err).__name__} {err})".strip())
+            complete = True
+    if not complete:
+        rec.truncate(size, "no data end record")
+    return Log(str(path), scan.out, scan.types(), scan.metadata, rec.loss(scan.out))
+
+
+class _McapRecords:
+    """The schemas, channels and metadata of an MCAP stream, and its messages decoded by mcap-ros2-support."""
+
+    def __init__(self, path: Path, topics: set[str] | None):
+        from mcap_ros2.decoder import DecoderFactory
+
+        self.path, self.topics = path, topics
+        self.schemas: dict[int, Any] = {}
+        self.channels: dict[int, Any] = {}
+        self.decoders: dict[int, Any] = {}
+        self.factory = DecoderFactory()
+        self.out: list[RawMessage] = []
+        self.metadata: dict[str, dict[str, str]] = {}
+
+    def on_record(self, record) -> None:
+        from mcap.records import Channel, Message, Metadata, Schema
+
+        if isinstance(record, Schema):
+            self.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            self.channels[record.id] = record
+        elif isinstance(record, Message):
+            self._message(record)
+        elif isinstance(record, Metadata):
+            self.metadata[record.name] = dict(record.metadata)
+
+    def _message(self, record) -> None:
+        path = str(self.path)
+        channel = self.channels.get(record.channel_id)
+        if channel is None:
+            raise LogError(path, f"message on unknown channel id {record.channel_id}")
+        if self.topics is not None and channel.topic not in self.topics:
+            return
+        schema = self.schemas.get(channel.schema_id)
+        decoder = self.decoders.get(channel.id)
+        if decoder is None:
+            decoder = self.factory.decoder_for(channel.message_encoding, schema)
+            if decoder is None or schema is None:
+                raise LogError(path, f"topic {channel.topic}: cannot decode message encoding "
+                               f"{channel.message_encoding!r} (schema {getattr(schema, 'name', None)!r})")
+            self.decoders[channel.id] = decoder
+        try:
+            msg = decoder(record.data)
+        except Exception as err:  # the decoder raises plain struct/index errors on bad CDR
+            raise LogError(path, f"topic {channel.topic}: cannot decode a {schema.name} "
+                           f"message at log time {record.log_time} ns: {err}") from err
+        self.out.append(RawMessage(channel.topic, schema.name, record.log_time, msg))
+
+    def types(self) -> dict[str, str]:
+        types = {c.topic: getattr(self.schemas.get(c.schema_id), "name", "") for c in self.channels.values()}
+        types.update({m.topic: m.msgtype for m in self.out})
+        return types
 
 
 def _last_time(out: list[RawMessage]) -> float:
     return max((m.log_time_ns for m in out), default=0) * 1e-9
-
-
-def _types(out: list[RawMessage], channels: dict, schemas: dict) -> dict[str, str]:
-    types = {c.topic: getattr(schemas.get(c.schema_id), "name", "") for c in channels.values()}
-    types.update({m.topic: m.msgtype for m in out})
-    return types
-
-
-def _read_rosbags(path: Path, topics: set[str] | None) -> Log:
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.typesys import Stores, get_typestore
-
-    if path.is_file() and path.stat().st_size == 0:
-        raise LogError(str(path), "empty file (0 bytes)")
-    out: list[RawMessage] = []
-    try:
-        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-            types = {c.topic: c.msgtype for c in reader.connections}
-            conns = [c for c in reader.connections if topics is None or c.topic in topics]
-            for conn, log_time, raw in reader.messages(connections=conns):
-                try:
-                    msg = reader.deserialize(raw, conn.msgtype)
-                except Exception as err:  # rosbags raises several types for bad payloads/unknown types
-                    raise LogError(str(path), f"topic {conn.topic}: cannot decode a {conn.msgtype} message "
-                                   f"at log time {log_time} ns: {type(err).__name__}: {err}") from err
-                out.append(RawMessage(conn.topic, conn.msgtype, log_time, msg))
-            metadata = _rosbag2_metadata(path)
-    except AnyReaderError as err:
-        raise LogError(str(path), f"cannot read the log: {str(err).splitlines()[0]}") from err
-    return Log(str(path), out, types, metadata)
-
-
-def _rosbag2_metadata(path: Path) -> dict[str, dict[str, str]]:
-    """rosbag2 ``custom_data`` (metadata.yaml), whose values may hold JSON, as metadata records."""
-    meta = path / "metadata.yaml" if path.is_dir() else None
-    if meta is None or not meta.is_file():
-        return {}
-    import yaml
-
-    info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information", {})
-    out = {}
-    for key, value in (info.get("custom_data") or {}).items():
-        try:
-            parsed = json.loads(value)
-            out[key] = {str(k): str(v) for k, v in parsed.items()} if isinstance(parsed, dict) else {key: value}
-        except (TypeError, ValueError):
-            out[key] = {key: str(value)}
-    return out

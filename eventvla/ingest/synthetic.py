@@ -93,18 +93,19 @@ def with_fields(msgs: list[Msg], topic: str, fn) -> list[Msg]:
 
 def write_log(path: Path | str, msgs: list[Msg], fmt: str | None = None,
               metadata: dict[str, dict[str, str]] | None = None, chunk_bytes: int = 64 * 1024,
-              compression: str = "zstd") -> Path:
+              compression: str | None = None) -> Path:
     """Writes ``msgs`` as ``fmt`` (default from the suffix: ``.mcap`` -> mcap, ``.bag`` -> ROS 1).
 
-    ``chunk_bytes`` and ``compression`` (``zstd``, ``lz4``, ``none``) apply to MCAP files only.
+    ``chunk_bytes`` and ``compression`` apply to MCAP files (``zstd``, the default, ``lz4``, ``none``)
+    and ROS 1 bags (``none``, the default, ``lz4``, ``bz2``).
     """
     path = Path(path)
     fmt = fmt or {".mcap": "mcap", ".bag": "bag"}[path.suffix]
     path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "mcap":
-        _write_mcap(path, msgs, metadata or {}, chunk_bytes, compression)
+        _write_mcap(path, msgs, metadata or {}, chunk_bytes, compression or "zstd")
     elif fmt == "bag":
-        _write_bag1(path, msgs)
+        _write_bag1(path, msgs, chunk_bytes, compression or "none")
     elif fmt in ("rosbag2-sqlite3", "rosbag2-mcap"):
         _write_rosbag2(path, msgs, fmt.split("-")[1])
     else:
@@ -171,13 +172,17 @@ def _typed(ts, m: Msg):
     return T[m.msgtype](**kw)
 
 
-def _write_bag1(path: Path, msgs: list[Msg]) -> None:
+def _write_bag1(path: Path, msgs: list[Msg], chunk_bytes: int, compression: str) -> None:
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)
     path.unlink(missing_ok=True)
-    with Writer(path) as writer:
+    writer = Writer(path)
+    if compression != "none":
+        writer.set_compression(Writer.CompressionFormat[compression.upper()])
+    writer.chunk_threshold = chunk_bytes
+    with writer:
         conns = {}
         for m in msgs:
             if m.topic not in conns:
