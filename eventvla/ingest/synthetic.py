@@ -202,3 +202,57 @@ def _write_rosbag2(path: Path, msgs: list[Msg], storage: str) -> None:
             if m.topic not in conns:
                 conns[m.topic] = writer.add_connection(m.topic, m.msgtype, typestore=ts)
             writer.write(conns[m.topic], m.log_time_ns, ts.serialize_cdr(_typed(ts, m), m.msgtype))
+
+
+#: A topic's offered QoS profiles as rosbag2 metadata versions 4 and 5 (Foxy, Galactic) wrote them in
+#: metadata.yaml: one YAML string with the enums as numbers (rosbag2's own test resources hold these).
+OLD_QOS = ("- history: 3\n  depth: 0\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 0\n    nsec: 0\n"
+           "  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 0\n"
+           "    nsec: 0\n  avoid_ros_namespace_conventions: false")
+
+
+def as_rosbag2_version(folder: Path, version: int) -> Path:
+    """Rewrites a rosbag2 folder written by rosbags (version 9) into the layout of metadata ``version`` 4
+    (Foxy) or 5 (Galactic: per-file ``files`` added): metadata.yaml without ``custom_data``,
+    ``ros_distro`` and type hashes, QoS profiles as :data:`OLD_QOS`; a sqlite3 file is rebuilt with the
+    tables of that era (``topics`` without type hashes, ``messages``; no ``schema`` or
+    ``message_definitions``) and no QoS profiles of its own, as the storage files rosbags then reads
+    nothing from; an mcap file keeps its channels' own (empty) profiles."""
+    import sqlite3
+
+    import yaml
+
+    if version not in (4, 5):
+        raise ValueError(f"version {version}, expected 4 or 5")
+    meta = folder / "metadata.yaml"
+    info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
+    old = {k: info[k] for k in ("storage_identifier", "relative_file_paths", "duration", "starting_time",
+                                "message_count")}
+    old["version"] = version
+    old["topics_with_message_count"] = [
+        {"topic_metadata": {"name": t["topic_metadata"]["name"], "type": t["topic_metadata"]["type"],
+                            "serialization_format": "cdr", "offered_qos_profiles": OLD_QOS},
+         "message_count": t["message_count"]} for t in info["topics_with_message_count"]]
+    if version >= 5:
+        old["files"] = info["files"]
+    old.update(compression_format="", compression_mode="")
+    meta.write_text(yaml.safe_dump({"rosbag2_bagfile_information": old}, sort_keys=False))
+    if info["storage_identifier"] == "sqlite3":
+        for name in info["relative_file_paths"]:
+            db = folder / name
+            rows = sqlite3.connect(db)
+            topics = rows.execute("SELECT id, name, type, serialization_format FROM topics").fetchall()
+            messages = rows.execute("SELECT id, topic_id, timestamp, data FROM messages").fetchall()
+            rows.close()
+            db.unlink()
+            con = sqlite3.connect(db)
+            con.executescript("CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, "
+                              "serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);"
+                              "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, "
+                              "timestamp INTEGER NOT NULL, data BLOB NOT NULL);"
+                              "CREATE INDEX timestamp_idx ON messages (timestamp ASC);")
+            con.executemany("INSERT INTO topics VALUES (?, ?, ?, ?, '')", topics)
+            con.executemany("INSERT INTO messages VALUES (?, ?, ?, ?)", messages)
+            con.commit()
+            con.close()
+    return folder

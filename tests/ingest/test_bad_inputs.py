@@ -84,13 +84,19 @@ def test_not_an_mcap_file(tmp_path, run, failed_cleanly):
     failed_cleanly(code, out, EXIT_BAD_INPUT, str(path), "not a readable MCAP file")
 
 
-@pytest.mark.parametrize("damage", ["unindexed", "bad_header"])
-def test_unindexed_or_damaged_ros1_bag(make_log, run, tmp_path, damage, failed_cleanly):
+def test_truncated_ros1_bag_recovers_complete_chunks_with_exit_3(make_log, run, tmp_path):
     path = make_log("pick_place/dynamic/b.bag", js_msgs(), fmt="bag")
     data = path.read_bytes()
-    path.write_bytes(data[: int(len(data) * 0.7)] if damage == "unindexed" else b"#NOTABAG V9.9\n" + data[13:])
+    path.write_bytes(data[: int(len(data) * 0.7)])  # no index, the last chunk cut (tests/ingest/test_damaged_logs.py)
     code, out = run(path)
-    failed_cleanly(code, out, EXIT_BAD_INPUT, str(path), "cannot read the log")
+    assert code == EXIT_RECOVERED_WITH_LOSS and f"recovered with loss: {path}" in out and "truncated" in out, out
+
+
+def test_not_a_ros1_bag(make_log, run, tmp_path, failed_cleanly):
+    path = make_log("pick_place/dynamic/b.bag", js_msgs(), fmt="bag")
+    path.write_bytes(b"#NOTABAG V9.9\n" + path.read_bytes()[13:])
+    code, out = run(path)
+    failed_cleanly(code, out, EXIT_BAD_INPUT, str(path), "cannot read the log: not a readable ROS 1 bag header")
 
 
 def test_missing_topic(make_log, run, tmp_path, failed_cleanly):
