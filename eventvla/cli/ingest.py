@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
 
         Every stream is resampled onto one fixed-fps grid (sample-and-hold with a max age per
         stream); writes meta/eventvla_episodes.jsonl and import_summary.json. Exit codes: 0 clean,
-        1 bad input, 2 usage/config error, 3 recovered with loss (damaged MCAP), 4 bad episodes
+        1 bad input, 2 usage/config error, 3 recovered with loss (a damaged MCAP, bag or rosbag2 storage file), 4 bad episodes
         skipped (--skip-bad). With RANK/WORLD_SIZE (torchrun, Slurm arrays) each rank imports its share
         into OUTPUT/.ranks/; `eventvla import-logs aggregate --output OUTPUT` then merges them.
         """

@@ -7,7 +7,7 @@ Modelled on ``mcap recover``: 0 nothing lost, 3 recovered with loss, other non-z
 | 0 | every log imported, nothing lost |
 | 1 | a log is bad (unreadable, missing topic, bad values...): nothing written |
 | 2 | configuration or usage error (unknown key, output exists): nothing written |
-| 3 | imported, but data was lost recovering a damaged MCAP (truncated file, corrupt chunk) |
+| 3 | imported, but data was lost recovering a damaged log (truncated file, corrupt chunk of an MCAP or ROS 1 bag, damaged rows of a rosbag2 sqlite3 file) |
 | 4 | imported, but bad logs or episodes were skipped (``skip_bad=true``), listed in the summary |
 """
 

@@ -56,9 +56,8 @@ def read_rosbag2(path: Path, topics: set[str] | None) -> Log:
     """
     if not (path / "metadata.yaml").is_file():
         return _read_storage(path, _split_files(path), topics, {})
-    info = _metadata(path)
-    expected = {t["topic_metadata"]["name"]: int(t["message_count"]) for t in info["topics_with_message_count"]
-                if topics is None or t["topic_metadata"]["name"] in topics}
+    info, counts, files = _metadata(path)
+    expected = {t: n for t, n in counts.items() if topics is None or t in topics}
     custom = _custom_data(info)
     try:
         log = _read_with_rosbags(path, topics, custom)
@@ -74,7 +73,6 @@ def read_rosbag2(path: Path, topics: set[str] | None) -> Log:
         raise LogError(str(path), f"cannot read the log as metadata.yaml states it ({why}); its storage files are "
                        f"{info.get('compression_format')}-compressed (compression_mode {compression}), which "
                        "eventvla does not read directly")
-    files = [path / Path(f).name for f in info["relative_file_paths"]]
     direct = _read_storage(path, files, topics, custom, info.get("storage_identifier", ""))
     short = _short(expected, direct)
     if short and direct.loss is None:
@@ -86,19 +84,19 @@ def read_rosbag2(path: Path, topics: set[str] | None) -> Log:
     return direct
 
 
-def _metadata(path: Path) -> dict[str, Any]:
+def _metadata(path: Path) -> tuple[dict[str, Any], dict[str, int], list[Path]]:
+    """metadata.yaml's ``rosbag2_bagfile_information``, its count per topic and its storage files."""
     import yaml
 
     meta = path / "metadata.yaml"
     try:
         info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
-        for t in info["topics_with_message_count"]:
-            t["topic_metadata"]["name"], int(t["message_count"])  # noqa: B018 (checks the fields)
-        info["relative_file_paths"]  # noqa: B018
+        counts = {str(t["topic_metadata"]["name"]): int(t["message_count"]) for t in info["topics_with_message_count"]}
+        files = [path / Path(f).name for f in info["relative_file_paths"]]
     except Exception as err:  # noqa: BLE001 (yaml errors, a missing key, a wrong type)
         raise LogError(str(meta), f"not a readable rosbag2 metadata.yaml ({describe(err)}); rebuild it from the "
                        f"storage files with `ros2 bag reindex {path}`") from err
-    return info
+    return info, counts, files
 
 
 def _custom_data(info: dict[str, Any]) -> dict[str, dict[str, str]]:
