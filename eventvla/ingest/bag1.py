@@ -77,10 +77,14 @@ class _Bag:
                 raise ValueError(f"file magic {magic[:16]!r}, expected b'#ROSBAG V2.0\\n'")
             header = Header.read(self.f, RecordType.BAGHEADER)
             fields = header.get_uint64("index_pos"), header.get_uint32("conn_count"), header.get_uint32("chunk_count")
+            encryptor = header.get("encryptor", b"")
             self.f.seek(read_uint32(self.f), os.SEEK_CUR)  # the header record's padding
         except Exception as err:  # noqa: BLE001 (rosbags' ReaderError, struct, unicode and value errors)
             raise LogError(str(self.path), f"cannot read the log: not a readable ROS 1 bag header ({describe(err)})"
                            ) from err
+        if encryptor:
+            raise LogError(str(self.path), f"cannot read the log: an encrypted bag (encryptor {encryptor!r}); decrypt "
+                           "it with `rosbag decrypt` first")
         return fields
 
     def index(self, index_pos: int, conn_count: int, chunk_count: int) -> list[tuple[int, int, int]] | None:

@@ -152,9 +152,11 @@ def _split_files(path: Path) -> list[Path]:
 
 def _read_storage(path: Path, files: list[Path], topics: set[str] | None, custom: dict[str, dict[str, str]],
                   storage: str = "") -> Log:
-    """Reads the storage files one after the other (mcap by eventvla's MCAP reader, sqlite3 directly)."""
+    """Reads the storage files one after the other (mcap by eventvla's MCAP reader, sqlite3 directly); an mcap
+    file's own metadata records are kept, under metadata.yaml's ``custom_data``."""
     messages: list[RawMessage] = []
     types: dict[str, str] = {}
+    metadata: dict[str, dict[str, str]] = {}
     losses: dict[str, dict[str, Any]] = {}
     for f in files:
         if not f.is_file():
@@ -168,9 +170,10 @@ def _read_storage(path: Path, files: list[Path], topics: set[str] | None, custom
             raise LogError(str(path), f"storage {kind!r} of {f.name}: expected mcap or sqlite3")
         messages.extend(log.messages)
         types.update(log.topic_types)
+        metadata.update({k: v for k, v in log.metadata.items() if k != "rosbag2"})  # (rosbag2's own copy of metadata.yaml)
         if log.loss:
             losses[f.name] = log.loss
-    return Log(str(path), messages, types, custom, merge_losses(losses))
+    return Log(str(path), messages, types, {**metadata, **custom}, merge_losses(losses))
 
 
 def read_db3(path: Path, topics: set[str] | None) -> Log:
