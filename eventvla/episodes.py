@@ -29,6 +29,12 @@ CONDITIONS = ("static", "dynamic")
 CONDITION_COLUMN = "episode.condition"
 TASK_COLUMN = "episode.task"
 PERTURBATION_COLUMN = "event.perturbation"
+#: The LeRobot feature specs of the episode columns (data/README.md section 2): ``import-logs`` creates
+#: its datasets with them, ``tag-episodes`` adds them to a dataset lerobot recorded.
+EPISODE_FEATURES = {CONDITION_COLUMN: {"dtype": "int8", "shape": (1,), "names": None},  # index into CONDITIONS
+                    TASK_COLUMN: {"dtype": "string", "shape": (1,), "names": None}}
+#: The spec of an ``event.<name>`` column (``event.perturbation``: 1 on a perturbation's frame, else 0).
+EVENT_FEATURE = {"dtype": "int8", "shape": (1,), "names": None}
 
 
 @dataclass(frozen=True)
@@ -62,7 +68,15 @@ class EpisodeInfo:
             raise ValueError(f"episode {self.episode_index}: condition {self.condition!r}, expected one of {CONDITIONS}")
 
 
+def episode_column_values(condition: str, task: str) -> dict:
+    """One frame's values of the :data:`EPISODE_FEATURES` columns (``add_frame``'s form)."""
+    import numpy as np
+
+    return {CONDITION_COLUMN: np.array([CONDITIONS.index(condition)], np.int8), TASK_COLUMN: task}
+
+
 def write_episode_infos(root: Path | str, infos: list[EpisodeInfo]) -> Path:
+    """Writes the sidecar of the dataset at ``root`` (one :class:`EpisodeInfo` per line, by episode index)."""
     lines = [json.dumps(dataclasses.asdict(e), sort_keys=True) for e in sorted(infos, key=lambda e: e.episode_index)]
     return atomic_write_text(Path(root) / SIDECAR, "\n".join(lines) + "\n")
 

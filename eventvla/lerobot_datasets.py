@@ -7,6 +7,10 @@ lerobot falls back to PyAV. :func:`video_backend` decides without importing torc
 video encoder's info lines too (errors stay visible): eventvla's stages show one progress bar of
 their own.
 
+Every dataset eventvla opens is checked first to be lerobot's v3 format (:func:`require_v3`): a v2.1
+dataset gets an error naming lerobot's own conversion command. :func:`edit_features` is lerobot's
+``modify_features`` (what ``lerobot-edit-dataset`` runs) for the columns ``eventvla tag-episodes`` adds.
+
 Usage:
     from eventvla.lerobot_datasets import lerobot_dataset
     ds = lerobot_dataset("local/x", root="runs/x/dataset", episodes=[0, 1])
@@ -17,8 +21,14 @@ from __future__ import annotations
 import ctypes.util
 import functools
 import importlib.util
+import json
 from pathlib import Path
 from typing import Any
+
+from eventvla.errors import InputError, MissingInputError
+
+#: lerobot's module that converts a v2.1 dataset to v3.0 (``python -m ...``; lerobot 0.7.1).
+CONVERT_V21_MODULE = "lerobot.scripts.convert_dataset_v21_to_v30"
 
 
 @functools.cache
@@ -42,10 +52,36 @@ def _quiet() -> None:
     av.logging.set_libav_level(av.logging.ERROR)  # FFmpeg's own printer, which lerobot restores after encoding
 
 
+def require_v3(root: Path | str) -> dict:
+    """The dataset's ``meta/info.json``, after checking that it is lerobot's v3 format.
+
+    Raises:
+        MissingInputError: no ``meta/info.json`` (not a LeRobot dataset).
+        InputError: an older format (v2.1 and before): the message gives lerobot's conversion command.
+    """
+    root = Path(root)
+    path = root / "meta" / "info.json"
+    if not path.is_file():
+        raise MissingInputError(f"{path}: missing; expected a LeRobot v3 dataset directory (meta/, data/)")
+    info = json.loads(path.read_text())
+    version = str(info.get("codebase_version", ""))
+    if not version.startswith("v3"):
+        raise InputError(
+            f"{path}: codebase_version {version or '(none)'}, expected v3.0; convert the dataset with lerobot's "
+            f"own command first: python -m {CONVERT_V21_MODULE} --repo-id=local/{root.name} --root={root} "
+            "--push-to-hub=false")
+    return info
+
+
 def lerobot_dataset(repo_id: str, root: Path | str, **kwargs: Any) -> Any:
-    """``LeRobotDataset(repo_id, root=root, **kwargs)`` with the video backend pinned, quietly."""
+    """``LeRobotDataset(repo_id, root=root, **kwargs)`` with the video backend pinned, quietly.
+
+    Raises:
+        InputError, MissingInputError: not a LeRobot v3 dataset (:func:`require_v3`).
+    """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    require_v3(root)
     _quiet()
     kwargs.setdefault("video_backend", video_backend())
     return LeRobotDataset(repo_id, root=root, **kwargs)
@@ -58,6 +94,45 @@ def create_lerobot_dataset(repo_id: str, fps: int, features: dict, root: Path | 
     _quiet()
     kwargs.setdefault("video_backend", video_backend())
     return LeRobotDataset.create(repo_id, fps, features=features, root=root, **kwargs)
+
+
+def edit_features(root: Path | str, output: Path | str, add: dict[str, tuple[Any, dict]], remove: list[str]) -> None:
+    """lerobot's ``modify_features`` (the copy ``lerobot-edit-dataset`` makes): the dataset at ``root`` with
+    the features ``remove`` dropped and ``add`` (name -> (per-frame values in data-file order, spec))
+    added, written as a new dataset at ``output`` (which must not exist; videos are copied).
+
+    A feature both removed and added (new values for a column the dataset has) takes two passes:
+    lerobot refuses to add a feature that the source holds.
+    """
+    import shutil
+    import tempfile
+    from unittest import mock
+
+    import tqdm
+    from lerobot.datasets import dataset_tools
+
+    modify_features = dataset_tools.modify_features
+    output = Path(output)
+    source = lerobot_dataset(f"local/{output.name}", root=root)
+    quiet_bars = mock.patch.object(dataset_tools, "tqdm", functools.partial(tqdm.tqdm, disable=True))
+    with quiet_bars, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.strip-") as scratch:
+        if remove:
+            stripped = Path(scratch) / "dataset"
+            modify_features(source, remove_features=list(remove), output_dir=stripped, repo_id=source.repo_id)
+            source = lerobot_dataset(source.repo_id, root=stripped)
+        modify_features(source, add_features=add, output_dir=output, repo_id=source.repo_id)
+    images = output / "images"
+    if images.is_dir() and not any(f.is_file() for f in images.rglob("*")):
+        shutil.rmtree(images)  # lerobot's emptied staging folder
+
+
+def episode_rows(root: Path | str) -> list[dict]:
+    """lerobot's episode table of the dataset at ``root``: ``episode_index``, ``length`` and ``tasks`` (lerobot's
+    task strings) of each episode, by index (read by pyarrow, without the stats columns)."""
+    table = _episodes_without_stats(Path(root))
+    rows = [{"episode_index": int(r["episode_index"]), "length": int(r["length"]), "tasks": list(r.get("tasks") or [])}
+            for r in table.select_columns([c for c in ("episode_index", "length", "tasks") if c in table.column_names])]
+    return sorted(rows, key=lambda r: r["episode_index"])
 
 
 def aggregate_lerobot_datasets(roots: list[Path], root: Path | str, repo_id: str) -> None:

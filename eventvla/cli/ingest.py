@@ -1,10 +1,12 @@
-"""``eventvla import-logs PATH... --output DIR``: teleop logs -> LeRobot v3 dataset.
+"""``eventvla import-logs PATH... --output DIR``: teleop logs -> LeRobot v3 dataset; ``eventvla tag-episodes
+DATASET``: a dataset recorded with lerobot -> the same per-episode tags.
 
 Usage:
     eventvla import-logs runs/x/logs --output runs/x/dataset topic_map=sim workers=2
     RANK=0 WORLD_SIZE=2 eventvla import-logs runs/x/logs --output runs/x/dataset   # one rank's share
     eventvla import-logs aggregate --output runs/x/dataset                          # merge the finished ranks
     eventvla inspect-log rig.mcap --draft-topic-map rig.yaml
+    eventvla tag-episodes runs/lab/dataset static=[0-19] dynamic=[20-39] task=pick_place
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from eventvla.cli.common import PrintConfig, as_overrides, execute, register_sch
 
 def register(app: typer.Typer) -> None:
     register_schema("import_logs", "eventvla.ingest.config:ImportConfig", argv=("import-logs",))
+    register_schema("tag_episodes", "eventvla.ingest.tag:TagConfig", argv=("tag-episodes",))
 
     @app.command("import-logs")
     def import_logs(
@@ -48,6 +51,40 @@ def register(app: typer.Typer) -> None:
         extra = as_overrides(inputs=(logs[1:] if aggregate else logs) or None, output_dir=output, aggregate=True if aggregate else None,
                              dry_run=True if dry_run else None, skip_bad=True if skip_bad else None, workers=workers)
         execute("import_logs", ImportConfig, _run, overrides, print_config, extra=extra)
+
+    @app.command("tag-episodes")
+    def tag_episodes(
+        args: Annotated[list[str] | None, typer.Argument(
+            help="The LeRobot v3 dataset folder, then Hydra overrides key=value: static=[0-19,25] dynamic=[20-39] "
+                 "(episode indices, ranges or [all]), match={push: dynamic} (lerobot's task string contains the "
+                 "text), task=NAME, task_names={cube: pick_place}, perturbations={21: [140,300]}.",
+            show_default=False)] = None,
+        output: Annotated[str | None, typer.Option("--output", "-o", help="Write the tagged dataset here "
+                                                   "(default: in place, replaced atomically).")] = None,
+        tags: Annotated[str | None, typer.Option("--tags", help="CSV or JSON of per-episode tags (columns "
+                                                 "episode_index, condition, task, perturbation_frames).")] = None,
+        print_config: PrintConfig = False,
+    ) -> None:
+        """Tag the episodes of a dataset recorded with lerobot (lerobot-record): condition static|dynamic,
+        task name, perturbation frames.
+
+        Writes what import-logs writes for its episodes, so that finetune, build-events, train-decoder,
+        calibrate and export take the dataset: the episode.condition, episode.task and event.perturbation
+        data columns (through lerobot's modify_features, the copy lerobot-edit-dataset makes; lerobot's
+        tools keep them) and meta/eventvla_episodes.jsonl. Per episode the ranges win over match rules, the
+        rules over the --tags file, the file over the dataset's own tags; an episode without a condition,
+        an unknown episode, condition or column is an error (exit code 1). Running it twice gives the same
+        dataset.
+        """
+        from eventvla.ingest.tag import TagConfig
+
+        words = [a for a in args or [] if "=" not in a]
+        overrides = [a for a in args or [] if "=" in a]
+        if len(words) > 1:
+            typer.secho(f"error: one dataset expected, got {words}", fg="red", err=True)
+            raise typer.Exit(2)
+        extra = as_overrides(dataset_dir=words[0] if words else None, output_dir=output, tags_file=tags)
+        execute("tag_episodes", TagConfig, _tagged, overrides, print_config, extra=extra)
 
     @app.command("inspect-log")
     def inspect_log(
@@ -101,3 +138,21 @@ def _run(cfg) -> None:
     if report.exit_code:
         typer.secho(f"exit code {report.exit_code}: " + EXIT_REASONS[report.exit_code], fg="yellow", err=True)
         raise typer.Exit(report.exit_code)
+
+
+def _tagged(cfg) -> None:
+    from collections import Counter
+    from pathlib import Path
+
+    from eventvla.ingest.tag import tag_episodes
+
+    infos = tag_episodes(cfg)
+    counts = Counter((e.task, e.condition) for e in infos)
+    perturbations = sum(len(e.perturbation_frames) for e in infos)
+    typer.echo(f"tagged {len(infos)} episode(s) of {cfg.output_dir or cfg.dataset_dir}: "
+               + ", ".join(f"{task} {cond} {n}" for (task, cond), n in sorted(counts.items()))
+               + f"; {perturbations} perturbation frame(s)")
+    if not perturbations and any(e.condition == "dynamic" for e in infos):
+        typer.secho("note: no perturbation frames: calibrate reports detection delays as absent "
+                    "(perturbations={EPISODE: [FRAMES]} or the --tags file gives them)", fg="yellow", err=True)
+    typer.echo(f"sidecar: {Path(cfg.output_dir or cfg.dataset_dir) / 'meta' / 'eventvla_episodes.jsonl'}")

@@ -25,9 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from eventvla.episodes import CONDITION_COLUMN, CONDITIONS, TASK_COLUMN, EpisodeInfo
+from eventvla.episodes import EPISODE_FEATURES, EVENT_FEATURE, EpisodeInfo, episode_column_values
 from eventvla.ingest.config import ImportConfig, vector_streams
 from eventvla.ingest.decode import Episode, LogResult, decode_log
 from eventvla.ingest.errors import EXIT_OK, EXIT_RECOVERED_WITH_LOSS, EXIT_SKIPPED, LogError
@@ -122,11 +120,10 @@ def features(cfg: ImportConfig, names: dict[str, list[str]]) -> dict[str, dict]:
     for stream in [*tm.cameras, *(v for v in vector_streams(tm) if v in names)]:  # (an optional one: when imported)
         out[STAMP_PREFIX + stream] = {"dtype": "float64", "shape": (1,), "names": None}
     for event in tm.events:
-        out[f"event.{event}"] = {"dtype": "int8", "shape": (1,), "names": None}
+        out[f"event.{event}"] = dict(EVENT_FEATURE)
     # The episode's own metadata, on every frame, so that lerobot's dataset tools (which keep data
     # columns but not extra files) keep it: the sidecar is rebuilt from these (eventvla.episodes).
-    out[CONDITION_COLUMN] = {"dtype": "int8", "shape": (1,), "names": None}  # index into CONDITIONS
-    out[TASK_COLUMN] = {"dtype": "string", "shape": (1,), "names": None}
+    out.update({key: dict(spec) for key, spec in EPISODE_FEATURES.items()})
     if cfg.on_gap == "keep":
         out["valid"] = {"dtype": "int8", "shape": (1,), "names": None}
     return out
@@ -136,7 +133,7 @@ def add_episode(dataset, ep: Episode) -> None:
     """Writes one decoded episode into a LeRobot dataset created with :func:`features`: its frames plus
     the per-frame episode columns (condition, task), with the instruction as LeRobot's ``task``."""
     keys = list(ep.frames)
-    episode_columns = {CONDITION_COLUMN: np.array([CONDITIONS.index(ep.condition)], np.int8), TASK_COLUMN: ep.task}
+    episode_columns = episode_column_values(ep.condition, ep.task)
     for t in range(ep.num_frames):
         dataset.add_frame({**{k: ep.frames[k][t] for k in keys}, **episode_columns, "task": ep.instruction})
     dataset.save_episode()

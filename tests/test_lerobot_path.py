@@ -1,0 +1,63 @@
+"""The LeRobot-dataset path, end to end through the CLI: a dataset lerobot's own API wrote as lerobot-record
+writes one (6 joints, cameras ``laptop`` and ``phone``, no sidecar), tagged with ``eventvla tag-episodes``,
+then train-base, finetune, build-events, train-decoder, calibrate and export at tiny size."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from eventvla.cli import app
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "ingest"))
+from lerobot_recorded import CAMERAS, JOINTS, record_dataset  # noqa: E402
+
+POLICY = ["policy.device=cpu", "policy.chunk_size=10", "policy.num_inference_steps=2", "batch_size=8", "log_every=1", "num_workers=0"]
+
+
+def _ok(args: list[str]) -> str:
+    import time
+
+    t0 = time.perf_counter()
+    res = CliRunner().invoke(app, [str(a) for a in args])
+    print(f"{args[0]}: {time.perf_counter() - t0:.1f} s")
+    assert res.exit_code == 0, f"{args[0]}: {res.output}\n{res.exception!r}"
+    return res.output
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """The whole path on one recorded dataset (the module's tests read its outputs)."""
+    root = tmp_path_factory.mktemp("lerobot_path")
+    dataset = record_dataset(root / "dataset", episodes=6, frames=36, moved=(4, 5))
+    out = {"root": root, "dataset": dataset}
+    out["tag"] = _ok(["tag-episodes", dataset, "static=[0-3]", "match={moves: dynamic}", "task=bin_pick",
+                      "perturbations={4: [18]}"])
+    _ok(["train-base", "-o", root / "base", f"dataset_dir={dataset}", *POLICY, "steps=4", "aux.weight=0"])
+    _ok(["finetune", "-o", root / "finetune", f"dataset_dir={dataset}", f"init_from={root / 'base'}", *POLICY,
+         "steps=3", "lora.r=4", "lora.alpha=8"])
+    _ok(["build-events", "--dataset", dataset, "--checkpoint", root / "finetune/final", "--output", root / "events",
+         "delay_steps=3", "batch_size=16"])
+    _ok(["train-decoder", "--events", root / "events", "--output", root / "decoder", "steps=6", "eval_every=3",
+         "checkpoint_every=3", "decoder.d_model=16", "decoder.n_layers=1", "batch_size=32", "val_fraction=0.4"])
+    out["calibrate"] = _ok(["calibrate", "--decoder", root / "decoder", "--output", root / "calibration",
+                            "--thresholds", root / "thresholds.json"])
+    _ok(["export", "--policy", root / "finetune/final", "--decoder", root / "decoder", "--thresholds",
+         root / "thresholds.json", "--output", root / "bundle", "scheduler.horizon=10", "scheduler.delay_steps=3"])
+    return out
+
+
+def test_a_lerobot_recorded_dataset_runs_every_stage(run):
+    root = run["root"]
+    meta = json.loads((root / "finetune/final/eventvla.json").read_text())
+    assert meta["cameras"] == [f"observation.images.{c}" for c in sorted(CAMERAS)]
+    assert meta["state_dim"] == meta["action_dim"] == len(JOINTS) == 6
+    assert meta["training"]["train_episodes"] == [0, 1, 2, 3]  # the static episodes the tags name
+    manifest = json.loads((root / "events/manifest.json").read_text())
+    assert manifest["num_episodes"] == 6 and manifest["cameras"] == meta["cameras"]
+    thresholds = json.loads((root / "thresholds.json").read_text())
+    assert list(thresholds["tasks"]) == ["bin_pick"]
+    bundle = json.loads((root / "bundle/bundle.json").read_text())
+    assert list(bundle["thresholds"]["tasks"]) == ["bin_pick"] and (root / "bundle/estimator.pt").is_file()
