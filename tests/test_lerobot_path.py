@@ -2,6 +2,7 @@
 writes one (6 joints, cameras ``laptop`` and ``phone``, no sidecar), tagged with ``eventvla tag-episodes``,
 then train-base, finetune, build-events, train-decoder, calibrate and export at tiny size."""
 
+import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -14,6 +15,9 @@ from eventvla.cli import app
 sys.path.insert(0, str(Path(__file__).resolve().parent / "ingest"))
 from lerobot_recorded import CAMERAS, JOINTS, record_dataset  # noqa: E402
 
+# the curves go to offline wandb runs where the extra is installed (tools/bootstrap.sh installs it)
+OFFLINE = (["wandb.enable=true", "wandb.mode=offline", "wandb.project=eventvla-tests"]
+           if importlib.util.find_spec("wandb") else [])
 POLICY = ["policy.device=cpu", "policy.chunk_size=10", "policy.num_inference_steps=2", "batch_size=8", "log_every=1", "num_workers=0"]
 
 
@@ -29,23 +33,29 @@ def _ok(args: list[str]) -> str:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """The whole path on one recorded dataset (the module's tests read its outputs)."""
+    """The whole path on one recorded dataset (the module's tests read its outputs); the fine-tune and the
+    decoder log their curves to offline wandb runs."""
     root = tmp_path_factory.mktemp("lerobot_path")
+    mp = pytest.MonkeyPatch()
+    for var in ("WANDB_CONFIG_DIR", "WANDB_CACHE_DIR", "WANDB_DATA_DIR"):
+        mp.setenv(var, str(root / "wandb_home"))
     dataset = record_dataset(root / "dataset", episodes=6, frames=36, moved=(4, 5))
     out = {"root": root, "dataset": dataset}
     out["tag"] = _ok(["tag-episodes", dataset, "static=[0-3]", "match={moves: dynamic}", "task=bin_pick",
                       "perturbations={4: [18]}"])
     _ok(["train-base", "-o", root / "base", f"dataset_dir={dataset}", *POLICY, "steps=4", "aux.weight=0"])
     _ok(["finetune", "-o", root / "finetune", f"dataset_dir={dataset}", f"init_from={root / 'base'}", *POLICY,
-         "steps=3", "lora.r=4", "lora.alpha=8"])
+         "steps=3", "lora.r=4", "lora.alpha=8", *OFFLINE])
     _ok(["build-events", "--dataset", dataset, "--checkpoint", root / "finetune/final", "--output", root / "events",
          "delay_steps=3", "batch_size=16"])
     _ok(["train-decoder", "--events", root / "events", "--output", root / "decoder", "steps=6", "eval_every=3",
-         "checkpoint_every=3", "decoder.d_model=16", "decoder.n_layers=1", "batch_size=32", "val_fraction=0.4"])
+         "checkpoint_every=3", "decoder.d_model=16", "decoder.n_layers=1", "batch_size=32", "val_fraction=0.4",
+         "log_every=2", *OFFLINE])
     out["calibrate"] = _ok(["calibrate", "--decoder", root / "decoder", "--output", root / "calibration",
                             "--thresholds", root / "thresholds.json"])
     _ok(["export", "--policy", root / "finetune/final", "--decoder", root / "decoder", "--thresholds",
          root / "thresholds.json", "--output", root / "bundle", "scheduler.horizon=10", "scheduler.delay_steps=3"])
+    mp.undo()
     return out
 
 
@@ -61,3 +71,15 @@ def test_a_lerobot_recorded_dataset_runs_every_stage(run):
     assert list(thresholds["tasks"]) == ["bin_pick"]
     bundle = json.loads((root / "bundle/bundle.json").read_text())
     assert list(bundle["thresholds"]["tasks"]) == ["bin_pick"] and (root / "bundle/estimator.pt").is_file()
+
+
+def test_the_fine_tune_and_the_decoder_curves_are_in_their_offline_wandb_runs(run):
+    pytest.importorskip("wandb")
+    from eventvla.tracking import read_offline_history
+
+    finetune = read_offline_history(run["root"] / "finetune")
+    assert [r["_step"] for r in finetune] == [1, 2, 3]
+    assert all({"train/loss", "train/lr", "train/grad_norm"} <= set(r) for r in finetune)
+    decoder = read_offline_history(run["root"] / "decoder")
+    assert [r["_step"] for r in decoder if "train/loss" in r] == [2, 4, 6]
+    assert [r["_step"] for r in decoder if "eval/auroc_event_vs_static" in r] == [3, 6]

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,13 +33,16 @@ import numpy as np
 
 from eventvla.events.decoder import DecoderConfig, DecoderError
 from eventvla.events.metrics import auroc, spearman
+from eventvla.tracking import WandbSettings
 
 log = logging.getLogger(__name__)
 
 #: Fields that may change between a run and its resume (they do not change what is learned so far).
 CHECKPOINT = "checkpoints/last"
 RESUMABLE_FIELDS = ("steps", "eval_every", "checkpoint_every", "threads", "resume", "overwrite", "progress",
-                    "max_steps_per_run")
+                    "max_steps_per_run", "log_every", "wandb")
+#: The validation metrics that go to wandb as ``eval/<name>`` (the rest stay in metrics.jsonl).
+EVAL_CURVES = ("val_loss", "auroc_event_vs_static", "spearman", "mae_log")
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,10 @@ class TrainDecoderConfig:
         progress: Show a tqdm progress bar.
         max_steps_per_run: Stop (after a checkpoint) once this invocation has taken this many steps,
             for time-limited jobs; rerun to continue. 0 = run to ``steps``.
+        log_every: Training curves (loss, learning rate, gradient norm; means over the window) go to
+            wandb every this many steps; validation at ``eval_every``.
+        wandb: Weights & Biases, off by default (lerobot's keys: ``wandb.enable=true wandb.project=P
+            wandb.mode=offline``; :mod:`eventvla.tracking`); a resumed run continues the same wandb run.
     """
 
     events_dir: str = "runs/sim/events"
@@ -103,6 +111,8 @@ class TrainDecoderConfig:
     overwrite: bool = False
     progress: bool = True
     max_steps_per_run: int = 0
+    log_every: int = 10
+    wandb: WandbSettings = field(default_factory=WandbSettings)
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -319,11 +329,12 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
     from safetensors.torch import load_file, save_file
     from tqdm import tqdm
 
-    from eventvla.config import save_resolved
+    from eventvla.config import save_resolved, to_dict
     from eventvla.events.decoder import EventDecoder, save_decoder
     from eventvla.events.shards import EventStore
     from eventvla.io import atomic_dir, atomic_write_json, atomic_write_text, is_done, mark_done
     from eventvla.provenance import git_commit, sha256_file, versions
+    from eventvla.tracking import start_tracking
     from eventvla.training import STATE_JSON, load_training_state, save_training_state, warmup_cosine
 
     out = Path(cfg.output_dir)
@@ -383,7 +394,9 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
 
     stop_at = min(cfg.steps, state["step"] + cfg.max_steps_per_run) if cfg.max_steps_per_run > 0 else cfg.steps
     bar = tqdm(total=cfg.steps, initial=state["step"], desc="train-decoder", disable=not cfg.progress)
+    tracker = start_tracking(cfg.wandb, out, to_dict(cfg), job="train-decoder")
     running: list[float] = []
+    window: list[tuple[float, float]] = []  # (loss, gradient norm) since the last logged step
     metrics: dict[str, Any] = history[-1] if history else {}
     while state["step"] < stop_at:
         for bi, batch in enumerate(_batches(store, split["train"], cfg, state["epoch"])):
@@ -395,21 +408,28 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
             loss = loss_fn(model.forward_log(za, zn), log_target(batch["score"], scale), cfg.loss, cfg.huber_delta)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            # the norm before clipping (curves); max_norm inf clips nothing (scale factor exactly 1)
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
             opt.step()
             sched.step()
             running.append(loss.item())
+            window.append((running[-1], float(grad_norm)))
             state["step"] += 1
             state["batch_in_epoch"] = bi + 1
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}")
             last = state["step"] >= cfg.steps
+            if state["step"] % cfg.log_every == 0 or last or state["step"] >= stop_at:
+                losses, norms = zip(*window, strict=True)
+                tracker.log({"train/loss": np.mean(losses), "train/lr": sched.get_last_lr()[0],
+                             "train/grad_norm": np.mean(norms)}, state["step"])
+                window = []
             if state["step"] % cfg.eval_every == 0 or last:
                 metrics = {"step": state["step"], "epoch": state["epoch"], "lr": sched.get_last_lr()[0],
                            "train_loss": float(np.mean(running)) if running else float("nan"),
                            **evaluate(model, store, val, positives, cfg, scale)}
                 running = []
+                tracker.log({f"eval/{k}": metrics[k] for k in EVAL_CURVES}, state["step"])
                 history.append(metrics)
                 atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in history))
                 bar.write(f"step {metrics['step']}: val_loss {metrics['val_loss']:.4f} spearman "
@@ -422,6 +442,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
             state["epoch"] += 1
             state["batch_in_epoch"] = 0
     bar.close()
+    tracker.finish()
     if state["step"] < cfg.steps:
         log.info("%s: stopped at step %d of %d (max_steps_per_run); rerun to continue", out, state["step"], cfg.steps)
         return {**metrics, "step": state["step"], "complete": False}

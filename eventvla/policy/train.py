@@ -14,6 +14,7 @@ Usage:
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 from contextlib import nullcontext
@@ -25,6 +26,7 @@ from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.auxiliary import AuxSettings
 from eventvla.policy.variants import ARCHITECTURE_FIELDS, PolicyConfig
+from eventvla.tracking import WandbSettings
 from eventvla.training import (
     RUN_CONFIG,
     STATE_JSON,
@@ -44,7 +46,7 @@ class TrainError(InputError):
 
 #: Keys that may change between the invocations of one run (budgets, bookkeeping, where the work runs).
 RESUMABLE_FIELDS = ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "num_workers", "resume",
-                    "max_steps_per_run", "cache_in_memory")
+                    "max_steps_per_run", "cache_in_memory", "wandb")
 
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
@@ -118,6 +120,9 @@ class TrainConfig:
         aux: Privileged auxiliary supervision (off by default): regress ``aux.feature`` (the sim's
             scene state) from the vision tokens through a head outside the policy; off, with a
             message, when the dataset has no such feature (:mod:`eventvla.policy.auxiliary`).
+        wandb: Training curves (loss, learning rate, gradient norm) to Weights & Biases, off by default
+            (lerobot's keys: ``wandb.enable=true wandb.project=P wandb.mode=offline``;
+            :mod:`eventvla.tracking`); a resumed run continues the same wandb run.
     """
 
     dataset_dir: str = "runs/sim/dataset"
@@ -146,6 +151,7 @@ class TrainConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
+    wandb: WandbSettings = field(default_factory=WandbSettings)
 
 
 def finetune(cfg: TrainConfig) -> Path:
@@ -223,6 +229,7 @@ def train(cfg: TrainConfig) -> Path:
         select_episodes,
         split_heldout,
     )
+    from eventvla.tracking import Tracker, start_tracking
 
     out = Path(cfg.output_dir)
     if is_done(out):
@@ -329,13 +336,16 @@ def train(cfg: TrainConfig) -> Path:
                 "aux": ({"feature": cfg.aux.feature, "weight": cfg.aux.weight, "names": aux.names,
                          "head_parameters": sum(p.numel() for p in aux.head.parameters())}
                         if aux is not None else {"off": aux_off})}
+    tracker = Tracker()
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         save_resolved(cfg, out)
+        job = "finetune" if cfg.lora.enabled or cfg.init_from else "train-base"
+        tracker = start_tracking(cfg.wandb, out, to_dict(cfg), job=job)
 
     bar = tqdm(total=cfg.steps, initial=step, desc=f"{'finetune' if cfg.lora.enabled else 'train'}",
                disable=not accelerator.is_local_main_process, dynamic_ncols=True)
-    t0, window_loss, window_aux, window_n = time.perf_counter(), 0.0, 0.0, 0
+    t0, window_loss, window_aux, window_grad, window_n = time.perf_counter(), 0.0, 0.0, 0.0, 0
     n_cams = len(handle.cameras)
     epoch = step // len(loader)
     stop_at = min(cfg.steps, step + cfg.max_steps_per_run) if cfg.max_steps_per_run else cfg.steps
@@ -357,25 +367,27 @@ def train(cfg: TrainConfig) -> Path:
                     window_aux += float(aux_loss.detach())
                     loss = loss + cfg.aux.weight * aux_loss
                 accelerator.backward(loss)
-                if o.grad_clip_norm > 0:
-                    accelerator.clip_grad_norm_(params, o.grad_clip_norm)
+                # the norm before clipping (curves); max_norm inf clips nothing (scale factor exactly 1)
+                grad_norm = accelerator.clip_grad_norm_(params, o.grad_clip_norm if o.grad_clip_norm > 0 else math.inf)
                 optimizer.step()
                 scheduler.step()
                 optimizer.zero_grad(set_to_none=True)
             step += 1
             window_loss, window_n = window_loss + float(loss.detach()), window_n + 1
+            window_grad += float(grad_norm) if grad_norm is not None else math.nan
             bar.update(1)
             if step % cfg.log_every == 0 or step == cfg.steps:
                 mean = accelerator.gather(torch.tensor([window_loss / window_n], device=accelerator.device)).mean()
                 record = {"step": step, "loss": float(mean), "lr": scheduler.get_last_lr()[0],
-                          "elapsed_s": round(time.perf_counter() - t0, 3)}
+                          "grad_norm": round(window_grad / window_n, 6), "elapsed_s": round(time.perf_counter() - t0, 3)}
                 if aux is not None:  # "loss" is the total; "aux_loss" the unweighted auxiliary MSE
                     record["aux_loss"] = round(window_aux / window_n, 6)
                 bar.set_postfix(loss=f"{record['loss']:.4f}")
                 if accelerator.is_main_process:
                     with open(out / METRICS, "a") as f:
                         f.write(json.dumps(record) + "\n")
-                window_loss, window_aux, window_n = 0.0, 0.0, 0
+                    tracker.log({f"train/{k}": v for k, v in record.items() if k not in ("step", "elapsed_s")}, step)
+                window_loss, window_aux, window_grad, window_n = 0.0, 0.0, 0.0, 0
             if step % cfg.checkpoint_every == 0 or step == stop_at:
                 accelerator.wait_for_everyone()
                 if accelerator.is_main_process:
@@ -384,6 +396,7 @@ def train(cfg: TrainConfig) -> Path:
                 break
         epoch += 1
     bar.close()
+    tracker.finish()
     accelerator.wait_for_everyone()
     if step < cfg.steps:
         return out / CHECKPOINTS / f"step_{step:08d}"

@@ -178,3 +178,22 @@ def test_cli_fails_clearly_on_a_task_without_static_episodes(tmp_path):
     assert result.exit_code == 1
     assert "task 'moving_target' has no static episodes" in result.output
     assert not (tmp_path / "thresholds.json").exists() and not (tmp_path / "cal").exists()
+
+
+def test_events_without_perturbation_frames_still_calibrate_with_those_metrics_absent(tmp_path):
+    # a dataset tagged dynamic without frames (eventvla tag-episodes with no perturbations=): nothing fails
+    eps = [{**e, "perturbation_frames": []} for e in fx.episodes_spec(n_static=3, n_dynamic=3, num_frames=24)]
+    events = fx.build(tmp_path / "events", eps)
+    metrics = train_decoder(TrainDecoderConfig(events_dir=str(events), output_dir=str(tmp_path / "dec"), steps=4,
+                                               batch_size=32, eval_every=4, checkpoint_every=4, progress=False,
+                                               decoder=DecoderConfig(pool_grid=0, d_model=16, n_heads=2, n_layers=1)))
+    assert metrics["n_event_pairs"] == 0 and np.isnan(metrics["auroc_event_vs_static"])
+    result = CliRunner().invoke(app, ["calibrate", "--decoder", str(tmp_path / "dec"), "--output", str(tmp_path / "cal"),
+                                      "--thresholds", str(tmp_path / "thresholds.json")])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((tmp_path / "thresholds.json").read_text())
+    sim = doc["trigger_simulation"]["pick_place"]
+    assert doc["tasks"]["pick_place"]["threshold"] > 0 and sim["static_minutes"] > 0
+    assert sim["perturbations"] == 0 and sim["detection_rate"] is None and sim["trigger_delay_s_median"] is None
+    assert "detected 0/0 perturbations, median trigger delay n/a" in result.output
+    assert any("no perturbation frames" in w for w in doc["warnings"]) and "no perturbation frames" in result.output
