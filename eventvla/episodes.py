@@ -90,12 +90,16 @@ def read_episode_infos(root: Path | str) -> list[EpisodeInfo]:
 
     Raises:
         MissingInputError: the dataset has neither the sidecar nor the ``episode.condition`` column
-            (it was not written by ``eventvla import-logs``), so the static/dynamic condition of its
-            episodes is unknown.
+            (neither ``eventvla import-logs`` nor ``eventvla tag-episodes`` wrote it), so the static/dynamic
+            condition of its episodes is unknown.
+        InputError: a LeRobot v2.1 dataset (the message gives lerobot's conversion command).
         ValueError: a line is malformed; the message names the file, the line and the field.
     """
     path = Path(root) / SIDECAR
     if not path.is_file():
+        from eventvla.lerobot_datasets import require_v3
+
+        require_v3(root)  # a v2.1 dataset: lerobot's conversion command, not "no condition column"
         infos = infos_from_columns(root)
         with contextlib.suppress(OSError):  # a read-only dataset: the rebuilt infos still serve this process
             write_episode_infos(root, infos)
@@ -139,8 +143,9 @@ def infos_from_columns(root: Path | str) -> list[EpisodeInfo]:
     if schema is None or CONDITION_COLUMN not in schema.names:
         raise MissingInputError(
             f"{root / SIDECAR}: missing, and {root / 'data'} has no {CONDITION_COLUMN!r} column: the dataset "
-            "has no per-episode condition (static/dynamic); import it with `eventvla import-logs` or write "
-            "the sidecar (see data/README.md).")
+            "has no per-episode condition (static/dynamic); tag its episodes with `eventvla tag-episodes "
+            f"{root} static=[...] dynamic=[...]` (a dataset recorded with lerobot), or import the logs with "
+            "`eventvla import-logs` (see data/README.md).")
     wanted = [c for c in ("episode_index", "frame_index", "task_index", CONDITION_COLUMN, TASK_COLUMN,
                           PERTURBATION_COLUMN) if c in schema.names]
     table = pa.concat_tables([pq.read_table(f, columns=wanted) for f in files])

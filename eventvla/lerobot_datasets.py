@@ -108,14 +108,17 @@ def edit_features(root: Path | str, output: Path | str, add: dict[str, tuple[Any
     import tempfile
     from unittest import mock
 
+    import datasets.utils.logging
     import tqdm
     from lerobot.datasets import dataset_tools
 
     modify_features = dataset_tools.modify_features
     output = Path(output)
     source = lerobot_dataset(f"local/{output.name}", root=root)
-    quiet_bars = mock.patch.object(dataset_tools, "tqdm", functools.partial(tqdm.tqdm, disable=True))
-    with quiet_bars, tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.strip-") as scratch:
+    # lerobot's bars off, HF datasets' kept off (lerobot's metadata loader turns them back on)
+    with mock.patch.object(dataset_tools, "tqdm", functools.partial(tqdm.tqdm, disable=True)), \
+            mock.patch.object(datasets.utils.logging, "enable_progress_bar", lambda: None), \
+            tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.strip-") as scratch:
         if remove:
             stripped = Path(scratch) / "dataset"
             modify_features(source, remove_features=list(remove), output_dir=stripped, repo_id=source.repo_id)

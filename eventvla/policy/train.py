@@ -277,6 +277,7 @@ def train(cfg: TrainConfig) -> Path:
     try:
         if cfg.init_from:
             handle = adapter.load_policy(cfg.init_from, expect_variant=cfg.policy.variant, device=device)
+            _check_base_fits(handle, features, cfg)
             mismatch = _feature_mismatch(handle, features)
             if cfg.normalization == "base" and mismatch:
                 raise TrainError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")
@@ -409,6 +410,23 @@ def train(cfg: TrainConfig) -> Path:
             save_resolved(cfg, tmp)
         mark_done(out, {"final": "final", "steps": step, "seed": cfg.seed})
     return final
+
+
+def _check_base_fits(handle, features: dict, cfg: TrainConfig) -> None:
+    """A fine-tune keeps its base's cameras and state/action widths: a dataset of another robot (other camera
+    names, other joints) needs a base of its own (train-base on it, or pi05 built for it from policy.pretrained_dir)."""
+    from eventvla.keys import image_keys
+
+    cams = sorted(image_keys(features))
+    fix = (f"record with the base's camera names and joints, train a base on this dataset (eventvla train-base "
+           f"dataset_dir={cfg.dataset_dir}), or start pi05 from its weights (init_from= policy.pretrained_dir=...)")
+    if sorted(handle.cameras) != cams:
+        raise TrainError(f"init_from={cfg.init_from}: the base sees cameras {list(handle.cameras)}, the dataset "
+                         f"{cfg.dataset_dir} has {cams}; {fix}")
+    widths = {key: int(features[key]["shape"][0]) for key in (STATE, ACTION)}
+    if (handle.state_dim, handle.action_dim) != (widths[STATE], widths[ACTION]):
+        raise TrainError(f"init_from={cfg.init_from}: the base's {STATE} / {ACTION} widths are {handle.state_dim} / "
+                         f"{handle.action_dim}, the dataset's {widths[STATE]} / {widths[ACTION]}; {fix}")
 
 
 def _feature_mismatch(handle, features: dict) -> str:

@@ -53,3 +53,46 @@ def record_dataset(root: Path, episodes: int = 6, frames: int = 40, moved: tuple
         ds.save_episode()
     ds.finalize()
     return root
+
+
+def write_v21_dataset(root: Path, episodes: int = 2, frames: int = 10, fps: int = 30) -> Path:
+    """A LeRobot v2.1 dataset as lerobot 0.3 wrote one (``codebase_version`` v2.1, one Parquet file per
+    episode, JSON Lines metadata; state and action only), which lerobot 0.7's v3 reader refuses."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    vec = {"dtype": "float32", "shape": [len(JOINTS)], "names": JOINTS}
+    scalar = {"dtype": "int64", "shape": [1], "names": None}
+    features = {"observation.state": vec, "action": vec, "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+                "frame_index": scalar, "episode_index": scalar, "index": scalar, "task_index": scalar}
+    (root / "meta").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    info = {"codebase_version": "v2.1", "robot_type": "so100_follower", "total_episodes": episodes,
+            "total_frames": episodes * frames, "total_tasks": 1, "total_videos": 0, "total_chunks": 1,
+            "chunks_size": 1000, "fps": fps, "splits": {"train": f"0:{episodes}"},
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "video_path": None, "features": features}
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": TASKS[0]}) + "\n")
+    lines, stats = [], []
+    rng = np.random.default_rng(0)
+    for ep in range(episodes):
+        state = rng.uniform(-1, 1, (frames, len(JOINTS))).astype(np.float32)
+        table = pa.table({"observation.state": list(state), "action": list(state),
+                          "timestamp": np.arange(frames, dtype=np.float32) / fps,
+                          "frame_index": np.arange(frames), "episode_index": np.full(frames, ep),
+                          "index": np.arange(frames) + ep * frames, "task_index": np.zeros(frames, np.int64)})
+        pq.write_table(table, root / "data" / "chunk-000" / f"episode_{ep:06d}.parquet")
+        lines.append(json.dumps({"episode_index": ep, "tasks": [TASKS[0]], "length": frames}))
+
+        def describe(x):
+            x = np.asarray(x, np.float64).reshape(len(x), -1)
+            return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
+                    "std": x.std(0).tolist(), "count": [len(x)]}
+
+        stats.append(json.dumps({"episode_index": ep, "stats": {k: describe(table[k].to_pylist()) for k in table.column_names}}))
+    (root / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    (root / "meta" / "episodes_stats.jsonl").write_text("\n".join(stats) + "\n")
+    return root
