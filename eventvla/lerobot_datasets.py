@@ -111,13 +111,16 @@ def edit_features(root: Path | str, output: Path | str, add: dict[str, tuple[Any
     import datasets.utils.logging
     import tqdm
     from lerobot.datasets import dataset_tools
+    from lerobot.datasets import lerobot_dataset as lerobot_dataset_module
 
     modify_features = dataset_tools.modify_features
     output = Path(output)
     source = lerobot_dataset(f"local/{output.name}", root=root)
-    # lerobot's bars off, HF datasets' kept off (lerobot's metadata loader turns them back on)
+    # lerobot's bars off, HF datasets' kept off (lerobot's metadata loader turns them back on), and the
+    # dataset modify_features opens at the end gets our backend (lerobot's default imports torchcodec)
     with mock.patch.object(dataset_tools, "tqdm", functools.partial(tqdm.tqdm, disable=True)), \
             mock.patch.object(datasets.utils.logging, "enable_progress_bar", lambda: None), \
+            mock.patch.object(lerobot_dataset_module, "get_safe_default_video_backend", video_backend), \
             tempfile.TemporaryDirectory(dir=output.parent, prefix=f".{output.name}.strip-") as scratch:
         if remove:
             stripped = Path(scratch) / "dataset"

@@ -56,8 +56,8 @@ def register(app: typer.Typer) -> None:
     def tag_episodes(
         args: Annotated[list[str] | None, typer.Argument(
             help="The LeRobot v3 dataset folder, then Hydra overrides key=value: static=[0-19,25] dynamic=[20-39] "
-                 "(episode indices, ranges or [all]), match={push: dynamic} (lerobot's task string contains the "
-                 "text), task=NAME, task_names={cube: pick_place}, perturbations={21: [140,300]}.",
+                 "(episode indices, ranges or [all]), match={push:dynamic} (lerobot's task string contains the "
+                 "text), task=NAME, task_names={cube:pick_place}, 'perturbations={21:[140,300]}' (quoted: bash expands braces with a comma).",
             show_default=False)] = None,
         output: Annotated[str | None, typer.Option("--output", "-o", help="Write the tagged dataset here "
                                                    "(default: in place, replaced atomically).")] = None,
@@ -154,5 +154,5 @@ def _tagged(cfg) -> None:
                + f"; {perturbations} perturbation frame(s)")
     if not perturbations and any(e.condition == "dynamic" for e in infos):
         typer.secho("note: no perturbation frames: calibrate reports detection delays as absent "
-                    "(perturbations={EPISODE: [FRAMES]} or the --tags file gives them)", fg="yellow", err=True)
+                    "(perturbations={EPISODE:[FRAMES]} or the --tags file gives them)", fg="yellow", err=True)
     typer.echo(f"sidecar: {Path(cfg.output_dir or cfg.dataset_dir) / 'meta' / 'eventvla_episodes.jsonl'}")

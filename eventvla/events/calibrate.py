@@ -292,7 +292,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
         if dyn_eps and not any(list(by_index[i]["perturbation_frames"] or []) for i in dyn_eps):
             warnings.append(f"task {task!r}: its {len(dyn_eps)} dynamic episode(s) have no perturbation frames: "
                             "detections and trigger delays are absent (null); give the frames with "
-                            "`eventvla tag-episodes DATASET perturbations={EPISODE: [FRAMES]}` and rebuild the events")
+                            "`eventvla tag-episodes DATASET perturbations={EPISODE:[FRAMES]}` and rebuild the events")
         dynamic = score(dyn_eps, cfg.dynamic_anchor_stride, f"{task} dynamic")
         entries[task] = {"threshold": threshold, "n_static_pairs": int(len(static["pred"])),
                          "n_static_episodes": len(static_eps), "static_episodes": static_eps, "source": source,
