@@ -56,7 +56,7 @@ def register(app: typer.Typer) -> None:
     def tag_episodes(
         args: Annotated[list[str] | None, typer.Argument(
             help="The LeRobot v3 dataset folder, then Hydra overrides key=value: static=[0-19,25] dynamic=[20-39] "
-                 "(episode indices, ranges or [all]), match={push:dynamic} (lerobot's task string contains the "
+                 "(episode indices and ranges, or the word all), match={push:dynamic} (lerobot's task string contains the "
                  "text), task=NAME, task_names={cube:pick_place}, 'perturbations={21:[140,300]}' (quoted: bash expands braces with a comma).",
             show_default=False)] = None,
         output: Annotated[str | None, typer.Option("--output", "-o", help="Write the tagged dataset here "
