@@ -115,7 +115,7 @@ def edit_features(root: Path | str, output: Path | str, add: dict[str, tuple[Any
 
     modify_features = dataset_tools.modify_features
     output = Path(output)
-    source = lerobot_dataset(f"local/{output.name}", root=root)
+    source = lerobot_dataset(f"local/{Path(root).name}", root=root)
     # lerobot's bars off, HF datasets' kept off (lerobot's metadata loader turns them back on), and the
     # dataset modify_features opens at the end gets our backend (lerobot's default imports torchcodec)
     with mock.patch.object(dataset_tools, "tqdm", functools.partial(tqdm.tqdm, disable=True)), \

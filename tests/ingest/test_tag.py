@@ -180,3 +180,17 @@ def test_finetune_from_a_base_of_other_cameras_and_joints_fails_clearly(dataset,
     assert res.exit_code == 1
     assert "the base sees cameras ['observation.images.front', 'observation.images.wrist']" in res.output
     assert "train a base on this dataset" in res.output
+
+
+def test_lerobots_delete_episodes_keeps_the_tags(dataset, tmp_path):
+    from lerobot.datasets.dataset_tools import delete_episodes
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    assert _run(dataset, "static=[0-3]", "dynamic=[4-5]", "perturbations={5:[7]}", "task=bin_pick")[0] == 0
+    source = LeRobotDataset("local/dataset", root=dataset, video_backend="pyav")
+    delete_episodes(source, episode_indices=[1], output_dir=tmp_path / "deleted", repo_id="local/deleted")
+    assert not (tmp_path / "deleted" / SIDECAR).exists()  # lerobot's tools drop the sidecar, keep the columns
+    infos = read_episode_infos(tmp_path / "deleted")
+    assert [(e.condition, e.perturbation_frames) for e in infos] == \
+        [("static", ())] * 3 + [("dynamic", ()), ("dynamic", (7,))]
+    assert {e.task for e in infos} == {"bin_pick"}
