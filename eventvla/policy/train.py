@@ -14,6 +14,7 @@ Usage:
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 from contextlib import nullcontext
@@ -25,6 +26,7 @@ from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.auxiliary import AuxSettings
 from eventvla.policy.variants import ARCHITECTURE_FIELDS, PolicyConfig
+from eventvla.tracking import WandbSettings
 from eventvla.training import (
     RUN_CONFIG,
     STATE_JSON,
@@ -44,7 +46,7 @@ class TrainError(InputError):
 
 #: Keys that may change between the invocations of one run (budgets, bookkeeping, where the work runs).
 RESUMABLE_FIELDS = ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "num_workers", "resume",
-                    "max_steps_per_run", "cache_in_memory")
+                    "max_steps_per_run", "cache_in_memory", "wandb")
 
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
@@ -136,6 +138,9 @@ class TrainConfig:
             message, when the dataset has no such feature (:mod:`eventvla.policy.auxiliary`).
         rehearsal: Off the paper's protocol, off by default: base-corpus frames mixed into every batch
             (:class:`RehearsalSettings`).
+        wandb: Training curves (loss, learning rate, gradient norm) to Weights & Biases, off by default
+            (lerobot's keys: ``wandb.enable=true wandb.project=P wandb.mode=offline``;
+            :mod:`eventvla.tracking`); a resumed run continues the same wandb run.
     """
 
     dataset_dir: str = "runs/sim/dataset"
@@ -165,6 +170,7 @@ class TrainConfig:
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
     rehearsal: RehearsalSettings = field(default_factory=RehearsalSettings)
+    wandb: WandbSettings = field(default_factory=WandbSettings)
 
 
 def finetune(cfg: TrainConfig) -> Path:
@@ -242,6 +248,7 @@ def train(cfg: TrainConfig) -> Path:
         select_episodes,
         split_heldout,
     )
+    from eventvla.tracking import Tracker, start_tracking
 
     out = Path(cfg.output_dir)
     if is_done(out):
@@ -290,6 +297,7 @@ def train(cfg: TrainConfig) -> Path:
     try:
         if cfg.init_from:
             handle = adapter.load_policy(cfg.init_from, expect_variant=cfg.policy.variant, device=device)
+            _check_base_fits(handle, features, cfg)
             mismatch = _feature_mismatch(handle, features)
             if cfg.normalization == "base" and mismatch:
                 raise TrainError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")
@@ -353,13 +361,16 @@ def train(cfg: TrainConfig) -> Path:
                 "aux": ({"feature": cfg.aux.feature, "weight": cfg.aux.weight, "names": aux.names,
                          "head_parameters": sum(p.numel() for p in aux.head.parameters())}
                         if aux is not None else {"off": aux_off})}
+    tracker = Tracker()
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         save_resolved(cfg, out)
+        job = "finetune" if cfg.lora.enabled or cfg.init_from else "train-base"
+        tracker = start_tracking(cfg.wandb, out, to_dict(cfg), job=job)
 
     bar = tqdm(total=cfg.steps, initial=step, desc=f"{'finetune' if cfg.lora.enabled else 'train'}",
                disable=not accelerator.is_local_main_process, dynamic_ncols=True)
-    t0, window_loss, window_aux, window_n = time.perf_counter(), 0.0, 0.0, 0
+    t0, window_loss, window_aux, window_grad, window_n = time.perf_counter(), 0.0, 0.0, 0.0, 0
     n_cams = len(handle.cameras)
     epoch = step // len(loader)
     stop_at = min(cfg.steps, step + cfg.max_steps_per_run) if cfg.max_steps_per_run else cfg.steps
@@ -383,25 +394,27 @@ def train(cfg: TrainConfig) -> Path:
                     window_aux += float(aux_loss.detach())
                     loss = loss + cfg.aux.weight * aux_loss
                 accelerator.backward(loss)
-                if o.grad_clip_norm > 0:
-                    accelerator.clip_grad_norm_(params, o.grad_clip_norm)
+                # the norm before clipping (curves); max_norm inf clips nothing (scale factor exactly 1)
+                grad_norm = accelerator.clip_grad_norm_(params, o.grad_clip_norm if o.grad_clip_norm > 0 else math.inf)
                 optimizer.step()
                 scheduler.step()
                 optimizer.zero_grad(set_to_none=True)
             step += 1
             window_loss, window_n = window_loss + float(loss.detach()), window_n + 1
+            window_grad += float(grad_norm) if grad_norm is not None else math.nan
             bar.update(1)
             if step % cfg.log_every == 0 or step == cfg.steps:
                 mean = accelerator.gather(torch.tensor([window_loss / window_n], device=accelerator.device)).mean()
                 record = {"step": step, "loss": float(mean), "lr": scheduler.get_last_lr()[0],
-                          "elapsed_s": round(time.perf_counter() - t0, 3)}
+                          "grad_norm": round(window_grad / window_n, 6), "elapsed_s": round(time.perf_counter() - t0, 3)}
                 if aux is not None:  # "loss" is the total; "aux_loss" the unweighted auxiliary MSE
                     record["aux_loss"] = round(window_aux / window_n, 6)
                 bar.set_postfix(loss=f"{record['loss']:.4f}")
                 if accelerator.is_main_process:
                     with open(out / METRICS, "a") as f:
                         f.write(json.dumps(record) + "\n")
-                window_loss, window_aux, window_n = 0.0, 0.0, 0
+                    tracker.log({f"train/{k}": v for k, v in record.items() if k not in ("step", "elapsed_s")}, step)
+                window_loss, window_aux, window_grad, window_n = 0.0, 0.0, 0.0, 0
             if step % cfg.checkpoint_every == 0 or step == stop_at:
                 accelerator.wait_for_everyone()
                 if accelerator.is_main_process:
@@ -410,6 +423,7 @@ def train(cfg: TrainConfig) -> Path:
                 break
         epoch += 1
     bar.close()
+    tracker.finish()
     accelerator.wait_for_everyone()
     if step < cfg.steps:
         return out / CHECKPOINTS / f"step_{step:08d}"
@@ -453,6 +467,23 @@ def _open_rehearsal(cfg: TrainConfig, features: dict):
         raise TrainError(f"rehearsal.dataset_dir={r.dataset_dir}: features {differ} differ from "
                          f"dataset_dir={cfg.dataset_dir}'s; rehearse a dataset of the same robot and cameras")
     return Rehearsal(dataset, count, cfg.seed)
+
+
+def _check_base_fits(handle, features: dict, cfg: TrainConfig) -> None:
+    """A fine-tune keeps its base's cameras and state/action widths: a dataset of another robot (other camera
+    names, other joints) needs a base of its own (train-base on it, or pi05 built for it from policy.pretrained_dir)."""
+    from eventvla.keys import image_keys
+
+    cams = sorted(image_keys(features))
+    fix = (f"record with the base's camera names and joints, train a base on this dataset (eventvla train-base "
+           f"dataset_dir={cfg.dataset_dir}), or start pi05 from its weights (init_from= policy.pretrained_dir=...)")
+    if sorted(handle.cameras) != cams:
+        raise TrainError(f"init_from={cfg.init_from}: the base sees cameras {list(handle.cameras)}, the dataset "
+                         f"{cfg.dataset_dir} has {cams}; {fix}")
+    widths = {key: int(features[key]["shape"][0]) for key in (STATE, ACTION)}
+    if (handle.state_dim, handle.action_dim) != (widths[STATE], widths[ACTION]):
+        raise TrainError(f"init_from={cfg.init_from}: the base's {STATE} / {ACTION} widths are {handle.state_dim} / "
+                         f"{handle.action_dim}, the dataset's {widths[STATE]} / {widths[ACTION]}; {fix}")
 
 
 def _feature_mismatch(handle, features: dict) -> str:
