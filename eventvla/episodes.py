@@ -43,6 +43,9 @@ class EpisodeInfo:
         num_frames: Frames kept after resampling.
         perturbation_frames: Frame indices (on the dataset's fps grid) at which the scene changed.
         perturbation_kinds: Kind of each perturbation (``obstacle_moved``, ``plate_moved``, ...).
+        distractor_frames: Frame indices at which a distractor started: a scene change that needs no
+            reaction (the sim world's ``walker``, ``object``, ``light``); never a perturbation.
+        distractor_kinds: Kind of each distractor.
         source: Path of the log the episode was imported from.
         summary: Import statistics (frames dropped, per-stream latency), free-form.
     """
@@ -54,6 +57,8 @@ class EpisodeInfo:
     num_frames: int
     perturbation_frames: tuple[int, ...] = ()
     perturbation_kinds: tuple[str, ...] = ()
+    distractor_frames: tuple[int, ...] = ()
+    distractor_kinds: tuple[str, ...] = ()
     source: str = ""
     summary: dict = field(default_factory=dict)
 
@@ -62,8 +67,18 @@ class EpisodeInfo:
             raise ValueError(f"episode {self.episode_index}: condition {self.condition!r}, expected one of {CONDITIONS}")
 
 
+#: Sidecar fields written only when not empty (the sidecars of distractor-free datasets stay as they were).
+_OPTIONAL_FIELDS = ("distractor_frames", "distractor_kinds")
+_TUPLE_FIELDS = ("perturbation_frames", "perturbation_kinds", *_OPTIONAL_FIELDS)
+
+
+def _row(info: EpisodeInfo) -> dict:
+    row = dataclasses.asdict(info)
+    return {k: v for k, v in row.items() if k not in _OPTIONAL_FIELDS or v}
+
+
 def write_episode_infos(root: Path | str, infos: list[EpisodeInfo]) -> Path:
-    lines = [json.dumps(dataclasses.asdict(e), sort_keys=True) for e in sorted(infos, key=lambda e: e.episode_index)]
+    lines = [json.dumps(_row(e), sort_keys=True) for e in sorted(infos, key=lambda e: e.episode_index)]
     return atomic_write_text(Path(root) / SIDECAR, "\n".join(lines) + "\n")
 
 
@@ -96,8 +111,8 @@ def read_episode_infos(root: Path | str) -> list[EpisodeInfo]:
             unknown = set(raw) - names
             if unknown:
                 raise ValueError(f"unknown field(s) {sorted(unknown)}")
-            raw["perturbation_frames"] = tuple(raw.get("perturbation_frames", ()))
-            raw["perturbation_kinds"] = tuple(raw.get("perturbation_kinds", ()))
+            for name in _TUPLE_FIELDS:
+                raw[name] = tuple(raw.get(name, ()))
             infos.append(EpisodeInfo(**raw))
         except (TypeError, ValueError) as err:
             raise ValueError(f"{path}:{lineno}: {err}") from err

@@ -16,7 +16,7 @@ import numpy as np
 
 from eventvla.episodes import CONDITIONS
 from eventvla.ingest import messages as M
-from eventvla.ingest.config import ImportConfig, vector_streams
+from eventvla.ingest.config import EventSpec, ImportConfig, vector_streams
 from eventvla.ingest.errors import LogError
 from eventvla.ingest.readers import RawMessage, read_log
 from eventvla.ingest.resample import event_frames, hold, latency_stats, make_grid, ok_runs
@@ -75,6 +75,10 @@ def decode_log(path: Path, cfg: ImportConfig) -> LogResult:
     by_topic: dict[str, list[RawMessage]] = {}
     for m in log.messages:
         by_topic.setdefault(m.topic, []).append(m)
+    announced = _announced_topics(tm, by_topic) - set(by_topic)
+    if announced:  # a distractor marker topic that an info message names: read it too
+        for m in read_log(path, announced).messages:
+            by_topic.setdefault(m.topic, []).append(m)
     for msgs in by_topic.values():
         msgs.sort(key=lambda m: m.log_time_ns)  # a linear MCAP scan yields chunk order, not time order
     if "environment_state" in streams and not by_topic.get(streams["environment_state"]):
@@ -110,6 +114,34 @@ def _check_types(path, tm, streams, by_topic) -> None:
         if topic and by_topic.get(topic) and by_topic[topic][0].msgtype not in M.STRING_TYPES:
             raise LogError(str(path), f"topic {topic}: unknown message type {by_topic[topic][0].msgtype} "
                            f"(expected std_msgs/msg/String holding JSON)")
+
+
+#: The event stream that marks distractors (scene changes that need no reaction) instead of task
+#: perturbations: a topic-map event of this name, or the topic an episode's info names as ``distractor_topic``
+#: (the sim world's ``/sim/distractor``), goes to the sidecar's ``distractor_frames``.
+DISTRACTOR_EVENT = "distractor"
+
+
+def _announced_topics(tm, by_topic) -> set[str]:
+    """The distractor marker topics that the info messages name (``distractor_topic``)."""
+    topics = set()
+    for topic in {tm.episode.info_topic, tm.episode.marker_topic} - {""}:
+        for m in by_topic.get(topic, []):
+            try:
+                named = M.json_string(m.msg, m.msgtype).get("distractor_topic")
+            except ValueError:
+                continue
+            if named:
+                topics.add(str(named))
+    return topics
+
+
+def _event_specs(tm, info: dict[str, str]) -> dict[str, EventSpec]:
+    """The topic map's event streams, plus the distractor markers of an episode whose info names their topic."""
+    specs = dict(tm.events)
+    if info.get("distractor_topic") and DISTRACTOR_EVENT not in specs:
+        specs[DISTRACTOR_EVENT] = EventSpec(topic=info["distractor_topic"])
+    return specs
 
 
 def _windows(marker_topic: str, by_topic) -> list[tuple[int, int, dict]]:
@@ -230,7 +262,7 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
     kept = np.concatenate([np.arange(a, b) for a, b in spans])
     starts = np.cumsum([0] + [b - a for a, b in spans])
     event_at = {}
-    for ename, espec in tm.events.items():
+    for ename, espec in _event_specs(tm, info).items():
         msgs = window.get(espec.topic, [])
         times = np.array([M.header_stamp_s(m.msg) or m.log_time_ns * 1e-9 for m in msgs])
         kinds = [str(M.json_string(m.msg, m.msgtype).get(espec.kind_field, "")) for m in msgs]
@@ -257,7 +289,8 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
             mine = (at >= 0) & (local >= 0) & (local < b - a)
             column = np.zeros((b - a, 1), np.int8)
             column[local[mine], 0] = 1
-            frames[f"event.{ename}"] = column
+            if ename in tm.events:  # (an info-named distractor topic has no column: the sidecar holds it)
+                frames[f"event.{ename}"] = column
             events[ename] = [(int(f), k) for f, k, m in zip(local, kinds, mine, strict=True) if m]
             if p_index == len(spans) - 1:
                 lost_events[ename] = int((at < 0).sum())

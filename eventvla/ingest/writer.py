@@ -29,7 +29,7 @@ import numpy as np
 
 from eventvla.episodes import CONDITION_COLUMN, CONDITIONS, TASK_COLUMN, EpisodeInfo
 from eventvla.ingest.config import ImportConfig, vector_streams
-from eventvla.ingest.decode import Episode, LogResult, decode_log
+from eventvla.ingest.decode import DISTRACTOR_EVENT, Episode, LogResult, decode_log
 from eventvla.ingest.errors import EXIT_OK, EXIT_RECOVERED_WITH_LOSS, EXIT_SKIPPED, LogError
 from eventvla.keys import ACTION, ENV_STATE, STAMP_PREFIX, STATE, image_key
 
@@ -101,8 +101,8 @@ class Part:
 
     @classmethod
     def from_dict(cls, root: Path | str, data: dict[str, Any]) -> Part:
-        infos = [EpisodeInfo(**{**i, "perturbation_frames": tuple(i["perturbation_frames"]),
-                                "perturbation_kinds": tuple(i["perturbation_kinds"])}) for i in data["infos"]]
+        tuples = ("perturbation_frames", "perturbation_kinds", "distractor_frames", "distractor_kinds")
+        infos = [EpisodeInfo(**{**i, **{k: tuple(i.get(k, ())) for k in tuples}}) for i in data["infos"]]
         return cls(str(root), ImportReport.from_dict(data["report"]), infos, data["names"], data["names_source"])
 
 
@@ -376,7 +376,10 @@ def account(report: ImportReport, result: LogResult, first_index: int) -> list[E
 def episode_info(index: int, ep: Episode) -> EpisodeInfo:
     """The sidecar row of an episode written as ``index``."""
     frames = sorted(ep.events.get("perturbation", []))
+    distractors = sorted(ep.events.get(DISTRACTOR_EVENT, []))
     return EpisodeInfo(episode_index=index, task=ep.task, instruction=ep.instruction, condition=ep.condition,
                        num_frames=ep.num_frames, perturbation_frames=tuple(f for f, _ in frames),
-                       perturbation_kinds=tuple(k for _, k in frames), source=ep.source,
+                       perturbation_kinds=tuple(k for _, k in frames),
+                       distractor_frames=tuple(f for f, _ in distractors),
+                       distractor_kinds=tuple(k for _, k in distractors), source=ep.source,
                        summary={**ep.summary, "events": {k: v for k, v in ep.events.items()}})

@@ -9,7 +9,9 @@ of the trial files, so the same seeds give the same tables whatever the machine 
 Outputs (``output_dir``): ``table2.csv|md`` (Task 1 stage-wise and full-task success, static and
 dynamic obstacle, the layout of the paper's Table II), ``task2.csv|md`` (moving-target success),
 ``smoothness.csv|md``, ``detection.csv|md`` (per estimator method and setting: perturbations detected,
-delay to the first trigger, false triggers per static minute), ``results.json`` (every rate with its
+delay to the first trigger, false triggers per static minute), ``distractors.csv|md`` (per method on
+the distractor settings: full success beside the distractor-free setting's, inferences per trial,
+false triggers per minute), ``results.json`` (every rate with its
 Wilson 95 % interval, ``ci95``), ``figures/aggregate.png``, ``figures/success.png`` (full-task success
 per setting with the intervals as error bars), ``figures/execution_horizon.png``,
 ``config.yaml``, ``run_info.json`` (wall times: the one non-deterministic file), ``_SUCCESS``.
@@ -33,7 +35,14 @@ import numpy as np
 
 from eventvla.errors import UsageError
 from eventvla.io import rounded
-from eventvla.sim.methods import DEFAULT_METHODS, SETTINGS, STAGES, check_names, method_label
+from eventvla.sim.methods import (
+    DEFAULT_METHODS,
+    DISTRACTOR_SETTINGS,
+    SETTINGS,
+    STAGES,
+    check_names,
+    method_label,
+)
 from eventvla.sim.trials import (
     RESULTS_FORMAT,
     TrialJob,
@@ -142,6 +151,9 @@ def tables(cells: dict[str, dict[str, dict]], methods: list[str],
     det = detection_table(cells, methods, chunk_source)
     if det is not None:
         out["detection"] = det
+    distracted = distractor_table(cells, methods, chunk_source)
+    if distracted is not None:
+        out["distractors"] = distracted
     keys = ("mean_jerk", "max_jerk", "mean_jump", "max_jump", "executed_per_chunk", "inferences", "events")
     rows = []
     for m in methods:
@@ -179,6 +191,41 @@ def detection_table(cells: dict[str, dict[str, dict]], methods: list[str],
     first = "Method" if chunk_source == "policy" else f"Method [{chunk_source} chunks]"
     return _table([first, "Setting", "Trials", "Perturbations detected", "Delay median (s)", "Delay P90 (s)",
                    "False triggers (static time)", "False triggers / static min"], rows)
+
+
+def false_triggers_per_minute(cell: dict) -> float | None:
+    """Event-triggered inferences per minute of a cell without perturbations (each one false): the detection
+    diagnostics' rate for a method with an estimator, 0 for one without (it never triggers); None
+    without trials."""
+    if not cell or not cell.get("trials"):
+        return None
+    d = cell.get("detection")
+    if d:
+        return d["false_triggers_per_static_minute"]
+    return 0.0 if not cell.get("events") else None
+
+
+def distractor_table(cells: dict[str, dict[str, dict]], methods: list[str],
+                     chunk_source: str = "policy") -> tuple[str, str] | None:
+    """Per method, on each distractor setting run (scene changes that need no reaction): full-task success
+    beside that of the distractor-free setting it varies (when run), inferences per trial and false triggers
+    per minute (every event there is false); None when no distractor setting ran."""
+    run = [s for s in DISTRACTOR_SETTINGS if any(s in cells[m] for m in methods)]
+    if not run:
+        return None
+    header = ["Method" if chunk_source == "policy" else f"Method [{chunk_source} chunks]"]
+    for s in run:
+        base = DISTRACTOR_SETTINGS[s]
+        header += [f"{s} full (%)", f"{base} full (%)", f"{s} inferences / trial", f"{s} false triggers / min"]
+    rows = []
+    for m in methods:
+        row = [method_label(m, chunk_source)]
+        for s in run:
+            cell = cells[m].get(s) or {}
+            row += [_pct(cell, "full"), _pct(cells[m].get(DISTRACTOR_SETTINGS[s]), "full"),
+                    _fmt(cell.get("inferences"), ".1f"), _fmt(false_triggers_per_minute(cell), ".1f")]
+        rows.append(row)
+    return _table(header, rows)
 
 
 def _trials(cells: dict, settings: list[str]) -> int:

@@ -31,7 +31,15 @@ import numpy as np
 
 from eventvla.errors import InputError
 from eventvla.io import rounded
-from eventvla.sim.methods import METHOD_TRIGGERS, ORACLE_METHODS, SETTINGS, STAGES, check_names, scheduler_for
+from eventvla.sim.methods import (
+    DISTRACTOR_SETTINGS,
+    METHOD_TRIGGERS,
+    ORACLE_METHODS,
+    SETTINGS,
+    STAGES,
+    check_names,
+    scheduler_for,
+)
 
 TRIAL_FORMAT = "eventvla.replay_trial/1"
 
@@ -137,7 +145,7 @@ class Replayer:
         self.lazy_images = bool(lazy_images)
         # worlds (a MuJoCo model, data and renderer each) kept between groups of trials: a reset world
         # steps exactly as a new one, and building a renderer costs about 40 ms (see :meth:`close`)
-        self._worlds: dict[int, list[Any]] = {}
+        self._worlds: dict[tuple[int, bool], list[Any]] = {}
         self.bundle = load_bundle(bundle)
         self.policy_dir = Path(policy).resolve()
         self.image_size = int(self.bundle.image_shape[1])
@@ -229,7 +237,8 @@ class Replayer:
             for trial, video_path in zip(trials, video_paths, strict=True):
                 trial_seed = int(seed) + int(trial)
                 wcfg = WorldConfig(task=task, condition=condition, image_size=self.render_size or self.image_size,
-                                   seed=trial_seed, time_limit_s=time_limit_s)
+                                   seed=trial_seed, time_limit_s=time_limit_s,
+                                   distractors=setting in DISTRACTOR_SETTINGS)
                 world = self._world(len(worlds), wcfg)
                 env = AsRecorded(world, self.image_size) if self.render_size else world
                 # (the oracle's anchor is the request's time: it declares anchor_from_policy = False)
@@ -255,7 +264,8 @@ class Replayer:
                 worlds.append(world), envs.append(env), controllers.append(ctl), frames.append(trial_frames)
             results = run_episodes(envs, [c.runtime for c in controllers], max_steps, on_step=hooks)
             outcomes = [{"stages": w.stages(), "stage_times": w.stage_times(),
-                         "perturbations": [p.to_json() for p in w.perturbations], "done": bool(w.done),
+                         "perturbations": [p.to_json() for p in w.perturbations],
+                         "distractors": [p.to_json() for p in w.distractors], "done": bool(w.done),
                          "contact": bool(w.obstacle_contact), "sim_t": w.t} for w in worlds]
         out = []
         for trial, ctl, result, outcome, trial_frames, path, model, est_model in zip(
@@ -272,10 +282,11 @@ class Replayer:
         return out
 
     def _world(self, index: int, cfg: Any) -> Any:
-        """The ``index``-th pooled world of ``cfg``'s image size, configured for ``cfg`` (reset by the run)."""
+        """The ``index``-th pooled world of ``cfg``'s image size and distractors, configured for ``cfg`` (reset
+        by the run)."""
         from eventvla.sim.world import World
 
-        pool = self._worlds.setdefault(cfg.image_size, [])
+        pool = self._worlds.setdefault((cfg.image_size, cfg.distractors), [])
         while len(pool) <= index:
             pool.append(World(cfg, lazy_images=self.lazy_images))
         pool[index].configure(cfg)
@@ -316,6 +327,7 @@ class Replayer:
             "stages": {k: bool(stages[k]) for k in STAGES}, "stage_times": outcome["stage_times"],
             "obstacle_contact": outcome["contact"], "done": outcome["done"], "steps": result.steps,
             "sim_time_s": outcome["sim_t"], "perturbations": outcome["perturbations"],
+            **({"distractors": outcome["distractors"]} if outcome["distractors"] else {}),
             "accounting": summary,
             "smoothness": {**smoothness(result.actions, sched.control_hz),
                            "mean_jump": summary["jump"]["mean"], "max_jump": summary["jump"]["max"]},

@@ -18,10 +18,13 @@ from pathlib import Path
 from eventvla.plots import pyplot, save_png
 
 SETTING_COLOURS = {"static_obstacle": "#4C72B0", "dynamic_obstacle": "#DD8452", "moving_target": "#55A868",
-                   "moving_target_static": "#8172B3"}
+                   "moving_target_static": "#8172B3", "distractor_static_obstacle": "#937860",
+                   "distractor_static_target": "#DA8BC3"}
 CAUSE_COLOURS = {"initial": "#1F77B4", "gap": "#7F7F7F", "event": "#D62728"}
 SETTING_LABELS = {"static_obstacle": "Task 1 static obstacle", "dynamic_obstacle": "Task 1 dynamic obstacle",
-                  "moving_target": "Task 2 moving target", "moving_target_static": "Task 2 static target"}
+                  "moving_target": "Task 2 moving target", "moving_target_static": "Task 2 static target",
+                  "distractor_static_obstacle": "Task 1 static obstacle, distractors",
+                  "distractor_static_target": "Task 2 static target, distractors"}
 
 
 def aggregate_bars(cells: dict[str, dict[str, dict]], methods: list[str], settings: list[str],

@@ -35,6 +35,7 @@ TOPICS = {
     "/teleop/command": JOINTS,
     "/episode/info": STRING,
     "/sim/perturbation": STRING,
+    "/sim/distractor": STRING,  # only in distractor episodes (RecordConfig.episodes.distractor_*)
     "/teleop/dart_offset": JOINTS,  # only in DART recordings (RecordConfig.dart)
     "/sim/scene_state": JOINTS,  # privileged: cube, plate and obstacle positions (training supervision)
 }

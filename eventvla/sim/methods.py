@@ -5,7 +5,7 @@ A *method* is one of the paper's schedulers with its preset: the parameters come
 as the bundle recorded it at export), and a method adds only what tells it apart (the fixed gaps'
 ``gap_steps``; the event methods' trigger). Presets are applied in one place,
 :func:`eventvla.runtime.schedulers.with_preset`. A *setting* is a task and
-a perturbation condition of the world. Replay, benchmark, figures and the report read these names
+a perturbation condition of the world, with or without distractors (``DISTRACTOR_SETTINGS``). Replay, benchmark, figures and the report read these names
 from here.
 
 Usage:
@@ -51,13 +51,19 @@ METHOD_LABELS = {"sync": "Synchronous", "dynamicvla": "DynamicVLA", "rtc": "RTC"
                  "event_oracle": "Event oracle"}
 #: Where a chunk comes from: the fine-tuned policy, or the scripted teleoperator (eventvla.sim.expert).
 CHUNK_SOURCES: tuple[str, ...] = ("policy", "expert")
-#: The paper's three evaluation settings, and Task 2 without the plate moving: (task, condition).
+#: The paper's three evaluation settings, Task 2 without the plate moving, and the two static settings
+#: with distractors (scene changes that need no reaction, :mod:`eventvla.sim.distractors`): (task, condition).
 SETTINGS: dict[str, tuple[str, str]] = {
     "static_obstacle": ("pick_place", "static"),
     "dynamic_obstacle": ("pick_place", "dynamic"),
     "moving_target": ("moving_target", "dynamic"),
     "moving_target_static": ("moving_target", "static"),
+    "distractor_static_obstacle": ("pick_place", "static"),
+    "distractor_static_target": ("moving_target", "static"),
 }
+#: The settings whose world runs the distractors, and the distractor-free setting each one varies.
+DISTRACTOR_SETTINGS: dict[str, str] = {"distractor_static_obstacle": "static_obstacle",
+                                       "distractor_static_target": "moving_target_static"}
 STAGES = ("pick", "avoid", "place", "full")
 
 

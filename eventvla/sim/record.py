@@ -14,6 +14,7 @@ Usage:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -30,6 +31,9 @@ from eventvla.sim.scene import CONDITIONS, CONTROL_HZ, LAYOUTS, TASKS
 from eventvla.sim.teleop import MOVED_HAND_SIDES, REACTION_DELAY_S
 
 FORMATS = ("mcap", "bag", "both")
+#: The topic of the distractor markers (std_msgs/String JSON, one per distractor as it starts); a
+#: distractor episode's ``/episode/info`` names it as ``distractor_topic``.
+DISTRACTOR_TOPIC = "/sim/distractor"
 
 
 @dataclass(frozen=True)
@@ -46,12 +50,20 @@ class EpisodeCounts:
             moved into the path).
         Both are recorded after the static ones (seeds continue: clear, then transport) into the same
         folder; their ``/episode/info`` names the scene (``"static_scene": "clear"|"transport"``).
+        distractor_static: More static episodes per task with distractors (scene changes that need no
+            reaction, :mod:`eventvla.sim.distractors`; the operator does not react to them), recorded
+            after every other static episode (seeds continue) into the same folder.
+        distractor_dynamic: More dynamic episodes per task with distractors, after the dynamic ones.
+        A distractor episode's ``/episode/info`` names its marker topic (``"distractor_topic":
+        "/sim/distractor"``), which carries one JSON message per distractor as it starts.
     """
 
     static: int = 20
     dynamic: int = 40
     static_clear: int = 0
     static_transport: int = 0
+    distractor_static: int = 0
+    distractor_dynamic: int = 0
 
 
 @dataclass(frozen=True)
@@ -128,6 +140,7 @@ class Job:
     episode: int
     stem: str  # output path without extension
     static_scene: str = "standing"
+    distractors: bool = False
 
 
 def _choices(value: str, allowed: tuple[str, ...], key: str) -> tuple[str, ...]:
@@ -147,8 +160,7 @@ def validate(cfg: RecordConfig) -> None:
               ("image_size", 16 <= cfg.image_size <= 1024, "16..1024"),
               ("jpeg_quality", 1 <= cfg.jpeg_quality <= 100, "1..100"),
               ("workers", cfg.workers >= 1, ">= 1"),
-              ("episodes", min(cfg.episodes.static, cfg.episodes.dynamic, cfg.episodes.static_clear,
-                               cfg.episodes.static_transport) >= 0,
+              ("episodes", min(dataclasses.astuple(cfg.episodes)) >= 0,
                ">= 0 per condition"),
               ("start_method", cfg.start_method in ("spawn", "forkserver"), "spawn or forkserver"),
               ("reaction_delay_s", cfg.reaction_delay_s >= 0, ">= 0"),
@@ -172,14 +184,16 @@ def jobs(cfg: RecordConfig) -> list[Job]:
     out = []
     for task in _choices(cfg.task, TASKS, "task"):
         for condition in _choices(cfg.condition, CONDITIONS, "condition"):
-            scenes = ["standing"] * getattr(cfg.episodes, condition)
+            scenes = [("standing", False)] * getattr(cfg.episodes, condition)
             if (task, condition) == ("pick_place", "static"):
-                scenes += ["clear"] * cfg.episodes.static_clear + ["transport"] * cfg.episodes.static_transport
+                scenes += [("clear", False)] * cfg.episodes.static_clear
+                scenes += [("transport", False)] * cfg.episodes.static_transport
+            scenes += [("standing", True)] * getattr(cfg.episodes, f"distractor_{condition}")
             first = cfg.dynamic_seed if condition == "dynamic" and cfg.dynamic_seed >= 0 else cfg.seed
-            for i, scene in enumerate(scenes):
+            for i, (scene, distractors) in enumerate(scenes):
                 seed = first + i
                 stem = str(Path(cfg.output_dir) / task / condition / f"ep{seed:06d}")
-                out.append(Job(task, condition, seed, i, stem, static_scene=scene))
+                out.append(Job(task, condition, seed, i, stem, static_scene=scene, distractors=distractors))
     return out
 
 
@@ -204,12 +218,15 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     from eventvla.sim.world import JOINT_NAMES, SCENE_STATE_NAMES, WorldConfig
 
     wcfg = WorldConfig(task=job.task, condition=job.condition, image_size=cfg.image_size, seed=job.seed,
-                       layout=cfg.layout, time_limit_s=cfg.time_limit_s, static_scene=job.static_scene)
+                       layout=cfg.layout, time_limit_s=cfg.time_limit_s, static_scene=job.static_scene,
+                       distractors=job.distractors)
     rng = np.random.default_rng([job.seed, 104729])  # stamp jitter only
     info = {"instruction": "", "task": job.task, "condition": job.condition, "seed": job.seed,
             "episode": job.episode}
     if job.static_scene != "standing":  # standing-hand logs keep the info they always had
         info["static_scene"] = job.static_scene
+    if job.distractors:  # (absent without: the logs of before keep their info)
+        info["distractor_topic"] = DISTRACTOR_TOPIC
     msgs: list[Message] = []
 
     def ns(t: float) -> int:
@@ -225,7 +242,7 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
                             moved_hand_side=cfg.moved_hand_side)
     info["instruction"] = obs.instruction
     msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
-    n_events, last_cmd = 0, None
+    n_events, n_distractors, last_cmd = 0, 0, None
     dart_rng = np.random.default_rng([job.seed, 15485863])  # the DART offset only
     keep = float(np.exp(-1.0 / (CONTROL_HZ * cfg.dart.tau_s)))
     offset = np.zeros(3)
@@ -240,6 +257,9 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
         for p in world.perturbations[n_events:]:
             msgs.append(Message("/sim/perturbation", ns(p.t), text=json.dumps(p.to_json(), sort_keys=True)))
         n_events = len(world.perturbations)
+        for p in world.distractors[n_distractors:]:
+            msgs.append(Message(DISTRACTOR_TOPIC, ns(p.t), text=json.dumps(p.to_json(), sort_keys=True)))
+        n_distractors = len(world.distractors)
         if world.done:
             break
         action = teleop.act(obs)
@@ -257,22 +277,25 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
                "stage_times": world.stage_times(),
                "obstacle_contact": world.obstacle_contact,
                "perturbations": [p.to_json() for p in world.perturbations]}
+    if job.distractors:
+        summary["distractors"] = [p.to_json() for p in world.distractors]
     return msgs, summary
 
 
-_WORLDS: dict[int, object] = {}
+_WORLDS: dict[tuple[int, bool], object] = {}
 
 
 def _world(wcfg):
-    """One World per image size and process, reset for every episode (building one costs ~0.3 s)."""
+    """One World per image size, distractors and process, reset for every episode (building one costs ~0.3 s)."""
     from eventvla.sim.world import World
 
-    if wcfg.image_size not in _WORLDS:
+    key = (wcfg.image_size, wcfg.distractors)
+    if key not in _WORLDS:
         import atexit
 
-        _WORLDS[wcfg.image_size] = world = World(wcfg)
+        _WORLDS[key] = world = World(wcfg)
         atexit.register(world.close)
-    return _WORLDS[wcfg.image_size]
+    return _WORLDS[key]
 
 
 def record_job(cfg: RecordConfig, job: Job) -> dict:
@@ -298,13 +321,16 @@ def _outcome(summary: dict, cfg: RecordConfig) -> dict[str, str]:
     return {"stages": json.dumps(summary["stages"], sort_keys=True), "duration_s": str(summary["duration_s"]),
             "perturbations": str(len(summary["perturbations"])), "image_size": str(cfg.image_size),
             "layout": cfg.layout, "reaction_delay_s": str(cfg.reaction_delay_s), "moved_hand_side": cfg.moved_hand_side,
-            "dart_sigma_m": str(cfg.dart.sigma_m), "dart_tau_s": str(cfg.dart.tau_s)}
+            "dart_sigma_m": str(cfg.dart.sigma_m), "dart_tau_s": str(cfg.dart.tau_s),
+            **({"distractors": str(len(summary["distractors"]))} if "distractors" in summary else {})}
 
 
 def _summary_from_file(job: Job, fmt: str) -> dict:
     """What a skipped episode's MCAP metadata says of its outcome (unknown for bags only)."""
     base = {"task": job.task, "condition": job.condition, "seed": job.seed, "episode": job.episode,
             "static_scene": job.static_scene}
+    if job.distractors:
+        base["distractor_episode"] = True
     if fmt == "bag":
         return base
     meta = read_metadata(job.stem + ".mcap").get("eventvla", {})
@@ -333,13 +359,16 @@ def _results(cfg: RecordConfig, todo: list[Job]) -> Iterator[dict]:
 
 def success_table(results: list[dict]) -> dict[str, dict[str, dict]]:
     """Success rate (``full`` stage) per task and condition over the episodes with a known outcome
-    (the static_clear / static_transport episodes under those names)."""
+    (the static_clear / static_transport episodes under those names, distractor episodes with the
+    suffix ``_distractor``)."""
     table: dict[str, dict[str, dict]] = {}
     for r in results:
         if "stages" not in r:
             continue
         scene = r.get("static_scene", "standing")
         condition = r["condition"] + ("" if scene == "standing" else f"_{scene}")
+        if "distractors" in r or r.get("distractor_episode"):
+            condition += "_distractor"
         cell = table.setdefault(r["task"], {}).setdefault(condition, {"episodes": 0, "success": 0})
         cell["episodes"] += 1
         cell["success"] += int(r["stages"]["full"])

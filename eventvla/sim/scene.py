@@ -44,17 +44,26 @@ INSTRUCTIONS = {
 }
 
 
-def scene_xml(image_size: int = 128) -> str:
-    """The MJCF of the world; ``image_size`` sizes the offscreen framebuffer."""
+def scene_xml(image_size: int = 128, distractors: bool = False) -> str:
+    """The MJCF of the world; ``image_size`` sizes the offscreen framebuffer; ``distractors`` adds the
+    distractor bodies (:mod:`eventvla.sim.distractors`; without them the MJCF is the one of before)."""
     size = max(int(image_size), 64)
-    return f"""
+    xml = _SCENE_XML.format(size=size)
+    if not distractors:
+        return xml
+    from eventvla.sim.distractors import scene_xml_bodies
+
+    return xml.replace("  </worldbody>", scene_xml_bodies() + "\n  </worldbody>", 1)
+
+
+_SCENE_XML = f"""
 <mujoco model="eventvla_table">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{1.0 / PHYSICS_HZ:.8f}" integrator="implicitfast" cone="elliptic" impratio="10"/>
   <visual>
     <!-- No shadows, no multisampling, coarse tessellation: about 0.7 ms per 128x128 view on Mesa. -->
     <quality shadowsize="0" offsamples="0" numslices="10" numstacks="4" numquads="1"/>
-    <global offwidth="{size}" offheight="{size}"/>
+    <global offwidth="{{size}}" offheight="{{size}}"/>
     <headlight ambient=".45 .45 .45" diffuse=".6 .6 .6" specular=".1 .1 .1"/>
   </visual>
   <default>

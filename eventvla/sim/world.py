@@ -73,6 +73,10 @@ class WorldConfig:
             effect elsewhere (see :func:`~eventvla.sim.scene.sample_layout`).
         settle_s: ``done`` turns true this long after every stage succeeded.
         render: Render the cameras (off for physics-only rollouts and tests).
+        distractors: Scene changes that need no reaction (:mod:`eventvla.sim.distractors`): a person
+            passing behind the table, an object sliding along the back edge, the light changing, on a
+            schedule drawn from the seed on a stream of their own. Off: the world is bit-identical to
+            one without them (MJCF, physics, renders, every draw).
     """
 
     task: str = "pick_place"
@@ -84,6 +88,7 @@ class WorldConfig:
     static_scene: str = "standing"
     settle_s: float = 0.3
     render: bool = True
+    distractors: bool = False
 
     def __post_init__(self):
         for name, value, allowed in (("task", self.task, TASKS), ("condition", self.condition, CONDITIONS),
@@ -140,7 +145,7 @@ class World:
         # the same, the physics does not depend on rendering
         self.lazy_images = bool(lazy_images)
         self._mj = mujoco
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(cfg.image_size))
+        self.model = mujoco.MjModel.from_xml_string(scene_xml(cfg.image_size, distractors=cfg.distractors))
         self.data = mujoco.MjData(self.model)
         self._renderer = mujoco.Renderer(self.model, cfg.image_size, cfg.image_size) if cfg.render else None
         name = self.model
@@ -157,9 +162,16 @@ class World:
         self._obstacle_mocap = name.body("obstacle").mocapid[0]
         geom = {g: name.geom(g).id for g in ("cube", "plate", "obstacle", "finger_left", "finger_right", "palm")}
         self._g = geom
+        self._distractor_mocap = {kind: name.body(f"distractor_{kind}").mocapid[0] for kind in ("walker", "object")} \
+            if cfg.distractors else {}
+        head = self.model.vis.headlight
+        self._headlight = (head.ambient.copy(), head.diffuse.copy(), head.specular.copy())
         self.instruction = INSTRUCTIONS[cfg.task]
         self.layout: Layout | None = None
         self.perturbations: list[Perturbation] = []
+        #: The distractors started so far (markers of scene changes that need no reaction; never perturbations).
+        self.distractors: list[Perturbation] = []
+        self._distraction = None
         self.joint_samples: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.steps = 0
         self._substeps = 0
@@ -205,6 +217,14 @@ class World:
         self._substeps = 0
         self._pairs = None
         self._protocol = make_protocol(self.cfg.task, self.cfg.condition, rng, layout)
+        self.distractors = []
+        self._distraction = None
+        if self.cfg.distractors:
+            from eventvla.sim.distractors import DistractorScene, draw_schedule
+
+            self._distraction = DistractorScene(draw_schedule(self.cfg.seed, self.cfg.task, self.cfg.condition,
+                                                              self.cfg.time_limit_s))
+            self.distractors.extend(self._distraction.update(self, 0.0))
         self._update_stages()
         self.joint_samples = [(0.0, *self._joint_state())]
         return self._observe()
@@ -212,9 +232,10 @@ class World:
     def configure(self, cfg: WorldConfig) -> None:
         """Makes ``cfg`` the episode config of the next :meth:`reset` (same ``image_size`` and
         ``render``): a world reused for another task, condition or seed (cheaper than a new World)."""
-        if (cfg.image_size, cfg.render) != (self.cfg.image_size, self.cfg.render):
-            raise ValueError(f"configure/reset(cfg): image_size/render {cfg.image_size}/{cfg.render} differ from the "
-                             f"world's {self.cfg.image_size}/{self.cfg.render}; build a new World")
+        built = (self.cfg.image_size, self.cfg.render, self.cfg.distractors)
+        if (cfg.image_size, cfg.render, cfg.distractors) != built:
+            raise ValueError(f"configure/reset(cfg): image_size/render/distractors {cfg.image_size}/{cfg.render}/"
+                             f"{cfg.distractors} differ from the world's {'/'.join(map(str, built))}; build a new World")
         self.cfg = cfg
         self.instruction = INSTRUCTIONS[cfg.task]
 
@@ -245,6 +266,8 @@ class World:
         self.steps += 1
         self._update_stages()
         self.perturbations.extend(self._protocol.update(self))
+        if self._distraction is not None:
+            self.distractors.extend(self._distraction.update(self, self.t))
         return self._observe()
 
     @property
@@ -337,6 +360,16 @@ class World:
         """Slides the plate to ``xy`` over ``duration_s`` (smoothstep in time)."""
         start = self._substeps / PHYSICS_HZ
         self._plate_motion = (start, max(duration_s, 1e-3), self.plate_pos()[:2], np.asarray(xy, float))
+
+    def move_distractor(self, kind: str, xyz: np.ndarray) -> None:
+        """Puts the distractor body ``kind`` (``walker`` or ``object``) at ``xyz`` (visual only)."""
+        self.data.mocap_pos[self._distractor_mocap[kind]] = xyz
+
+    def set_light(self, factor: float) -> None:
+        """Scales the headlight's ambient, diffuse and specular light (1 = the scene's own)."""
+        head = self.model.vis.headlight
+        for now, base in zip((head.ambient, head.diffuse, head.specular), self._headlight, strict=True):
+            now[:] = np.clip(base * factor, 0.0, 1.0)
 
     # ------------------------------------------------------------------ internals
     def _advance_plate(self) -> None:
