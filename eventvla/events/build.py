@@ -45,6 +45,8 @@ from eventvla.keys import ACTION
 from eventvla.training import RUN_CONFIG, ensure_same_run
 
 SEED_RULE = "int.from_bytes(blake2b(f'{seed}:{episode}:{anchor}', digest_size=8), 'little') >> 1"
+#: Where a pair's label comes from (``BuildEventsConfig.labels``).
+LABELS = ("algorithm1", "annotated", "expert")
 #: Fields that do not change what is written (where and how the work is split): free to differ on resume.
 _RUNTIME_FIELDS = ("rank", "world_size", "aggregate", "overwrite")
 
@@ -66,6 +68,14 @@ class BuildEventsConfig:
         seed: Base seed of the flow noise; anchor j of episode e uses ``anchor_seed(seed, e, j)``.
         noise_scale: Scale of that flow noise (``PolicyHandle.noise_scale``): label with the sampler the
             deployment runs (1 = pi05's standard normal; 0 = the deterministic flow from zero noise).
+        labels: What labels a pair: ``algorithm1`` (the paper: MSE of the demonstrated chunk against the
+            policy's Â_j), ``annotated`` (1 when a perturbation marker of the log, the topic map's
+            ``events.perturbation``, falls after the anchor and by the current frame, else 0: no policy
+            prediction; a deviation from the paper, docs/events.md) or ``expert`` (sim logs only: Algorithm 1
+            with the scripted operator answering the anchor's chunk request, the clean-label diagnostic;
+            :mod:`eventvla.sim.expert_labels`). Every frame's features are the policy's either way.
+        noise_samples: Â_j is the mean of this many flow-noise draws (``algorithm1``; 1 = the paper's one
+            draw; sample s > 0 of anchor j seeds ``blake2b(f'{seed}:{episode}:{j}:{s}')``).
         label_dims: Names of the action dims (the dataset's ``features.action.names``) the label's
             prefix MSE averages over; empty = all of them, Algorithm 1 as written. The embedded
             world labels ``[x, y]``: its events displace the path in the table's plane, while z and the
@@ -96,6 +106,8 @@ class BuildEventsConfig:
     pool: int = 1
     seed: int = 0
     noise_scale: float = 1.0
+    labels: str = "algorithm1"
+    noise_samples: int = 1
     label_dims: list[str] = field(default_factory=list)
     episodes: list[int] = field(default_factory=list)
     conditions: list[str] = field(default_factory=lambda: ["static", "dynamic"])
@@ -218,7 +230,7 @@ def _literal_chunks(policy, frames, actions, episode: int, cfg: BuildEventsConfi
                     dims: list[int] | None):
     """The literal algorithm's pairs recast as the fast path's chunks (each frame's first encoding)."""
     lit = L.label_episode_literal(policy, frames, actions, episode, cfg.seed, cfg.delay_steps, cfg.pool, passes,
-                                  dims)
+                                  dims, cfg.noise_samples)
     num_k = policy.chunk_size - cfg.delay_steps
     per_frame: dict[int, np.ndarray] = {}
     for j, f, za, zc in zip(lit.anchor_frame, lit.current_frame, lit.z_anchor, lit.z_current, strict=True):
@@ -262,6 +274,9 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
         raise BuildEventsError("pool, batch_size and episodes_per_group must be >= 1")
     if not cfg.noise_scale >= 0:
         raise BuildEventsError(f"noise_scale={cfg.noise_scale}: expected >= 0")
+    if cfg.labels not in LABELS or cfg.noise_samples < 1 or (cfg.literal and cfg.labels != "algorithm1"):
+        raise BuildEventsError(f"labels={cfg.labels!r} (one of {LABELS}; literal=true labels algorithm1 only), "
+                               f"noise_samples={cfg.noise_samples} (>= 1)")
     root, ckpt = Path(cfg.dataset_dir), Path(cfg.checkpoint)
     info_path = root / "meta" / "info.json"
     if not info_path.is_file():
@@ -272,6 +287,8 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     horizon, num_k = policy.chunk_size, policy.chunk_size - cfg.delay_steps
     if num_k < 1:
         raise BuildEventsError(f"delay_steps={cfg.delay_steps}: must be below the checkpoint's chunk size {horizon}")
+    if cfg.labels == "annotated":
+        _check_markers(cfg, root)  # before anything is written
     fingerprint = _fingerprint(cfg, sha256_tree(ckpt))
     if is_done(out) and (out / RUN_CONFIG).is_file() and not cfg.overwrite:
         _open_output(cfg, out, fingerprint, world)  # same settings, or a clear error
@@ -296,6 +313,7 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
         "pool": cfg.pool, "variant": policy.variant, "checkpoint": str(ckpt),
         "checkpoint_sha256": fingerprint["checkpoint_sha256"], "dataset_dir": str(root), "base_seed": cfg.seed,
         "seed_rule": SEED_RULE, "noise_scale": float(cfg.noise_scale), "literal": cfg.literal,
+        "labels": cfg.labels, "noise_samples": cfg.noise_samples,
         "label_space": "policy.normalize_actions (absolute-action q01/q99 -> [-1, 1])",
         "label_dims": list(cfg.label_dims) if dims is not None else list(action_names or []),
         "feature_source": "anchor frames: the predict call's own forward (projector output); "
@@ -354,7 +372,8 @@ def _load(cfg: BuildEventsConfig, ckpt: Path):
 
 def _episode_row(info, horizon: int) -> dict:
     row = {"episode_index": info.episode_index, "task": info.task, "condition": info.condition,
-           "num_frames": info.num_frames, "perturbation_frames": list(info.perturbation_frames)}
+           "num_frames": info.num_frames, "perturbation_frames": list(info.perturbation_frames),
+           "distractor_frames": list(info.distractor_frames)}
     if info.num_frames < horizon:
         row["skipped"] = f"{info.num_frames} frames < chunk size {horizon}"
     return row
@@ -370,8 +389,10 @@ def _label_one(policy, dataset, ranges, info, cfg: BuildEventsConfig, passes, gw
     if cfg.literal:
         chunks = _literal_chunks(policy, frames, actions, ep, cfg, passes, dims)
     else:
+        reference = _expert_reference(info, actions, policy.chunk_size) if cfg.labels == "expert" else None
+        marked = list(info.perturbation_frames) if cfg.labels == "annotated" else None
         chunks = L.label_episode(policy, frames, actions, ep, cfg.seed, cfg.delay_steps, cfg.batch_size, cfg.pool,
-                                 passes, dims)
+                                 passes, dims, cfg.noise_samples, reference, marked)
     for chunk in chunks:
         gw.write_features(feature_table(ep, chunk.frames, policy.cameras, chunk.features))
         if chunk.scores is not None:
@@ -380,6 +401,31 @@ def _label_one(policy, dataset, ranges, info, cfg: BuildEventsConfig, passes, gw
             bar.update(len(chunk.anchors))
         if hook:
             hook("chunk", ep)
+
+
+def _check_markers(cfg: BuildEventsConfig, root: Path) -> None:
+    """``labels=annotated`` needs perturbation markers in the episodes it labels."""
+    from eventvla.episodes import SIDECAR, read_episode_infos
+
+    try:
+        infos = read_episode_infos(root)
+    except (FileNotFoundError, ValueError) as err:
+        raise BuildEventsError(str(err)) from err
+    chosen = [e for e in infos if (not cfg.episodes or e.episode_index in cfg.episodes) and e.condition in cfg.conditions]
+    if not any(e.perturbation_frames for e in chosen):
+        raise BuildEventsError(f"labels=annotated: no selected episode of {root / SIDECAR} has a perturbation marker "
+                               "(perturbation_frames, from the topic map's events.perturbation): this rig records "
+                               "none; label with labels=algorithm1")
+
+
+def _expert_reference(info, actions: np.ndarray, horizon: int) -> np.ndarray:
+    """The scripted expert's chunk at every anchor of a sim episode (``labels=expert``), re-simulated from its log."""
+    from eventvla.sim.expert_labels import ExpertLabelError, expert_chunks
+
+    try:
+        return expert_chunks(info.source, actions, horizon)
+    except ExpertLabelError as err:
+        raise BuildEventsError(f"labels=expert, episode {info.episode_index}: {err}") from err
 
 
 def _aggregate_only(out: Path) -> dict[str, Any]:

@@ -77,9 +77,12 @@ class EpisodeChunk:
     scores: np.ndarray | None = None
 
 
-def anchor_seed(base_seed: int, episode: int, anchor: int) -> int:
-    """The flow-noise seed of one (episode, anchor): a stable 63-bit hash (not Python's salted hash)."""
-    digest = hashlib.blake2b(f"{base_seed}:{episode}:{anchor}".encode(), digest_size=8).digest()
+def anchor_seed(base_seed: int, episode: int, anchor: int, sample: int = 0) -> int:
+    """The flow-noise seed of one (episode, anchor): a stable 63-bit hash (not Python's salted hash).
+    Sample ``s > 0`` of an anchor whose Â_j averages several noise draws (``noise_samples``) hashes
+    ``f"{base_seed}:{episode}:{anchor}:{s}"``; sample 0 is the single draw's seed."""
+    key = f"{base_seed}:{episode}:{anchor}" + (f":{sample}" if sample else "")
+    digest = hashlib.blake2b(key.encode(), digest_size=8).digest()
     return int.from_bytes(digest, "little") >> 1
 
 
@@ -183,9 +186,33 @@ def predict(policy: Policy, frames: list[dict], seeds: list[int], passes: Passes
     return normalized(policy, out.actions), _numpy(out.features)
 
 
+def predict_mean(policy: Policy, frames: list[dict], anchors: Sequence[int], episode: int, base_seed: int,
+                 samples: int, passes: Passes):
+    """Â_j as the mean of ``samples`` flow-noise draws (seeds :func:`anchor_seed` with sample 0 .. K-1; K = 1
+    is the single draw of Algorithm 1 as written); the features come from the first call."""
+    pred, feats = predict(policy, frames, [anchor_seed(base_seed, episode, int(j)) for j in anchors], passes)
+    for sample in range(1, samples):
+        more, _ = predict(policy, frames, [anchor_seed(base_seed, episode, int(j), sample) for j in anchors], passes)
+        pred = pred + more
+    return pred / samples, feats
+
+
+def annotated_scores(anchors: np.ndarray, num_k: int, event_frames: Sequence[int]) -> np.ndarray:
+    """Labels from event markers instead of Algorithm 1 (``labels=annotated``): e_{j,j+k} = 1 when a marked
+    frame p has j < p <= j + k (the change is after the anchor and visible now), else 0. (n, num_k) float64."""
+    ks = np.arange(1, num_k + 1)[None, :]
+    js = np.asarray(anchors)[:, None]
+    out = np.zeros((len(anchors), num_k))
+    for p in event_frames:
+        out[(js < p) & (js + ks >= p)] = 1.0
+    return out
+
+
 def label_episode(policy: Policy, frames: Sequence[dict], actions: np.ndarray, episode: int, base_seed: int,
                   delay_steps: int, batch_size: int = 16, pool: int = 1,
-                  passes: Passes | None = None, dims: Sequence[int] | None = None) -> Iterator[EpisodeChunk]:
+                  passes: Passes | None = None, dims: Sequence[int] | None = None, noise_samples: int = 1,
+                  reference: np.ndarray | None = None,
+                  event_frames: Sequence[int] | None = None) -> Iterator[EpisodeChunk]:
     """The fast path over one episode (see the module docstring).
 
     Args:
@@ -199,6 +226,12 @@ def label_episode(policy: Policy, frames: Sequence[dict], actions: np.ndarray, e
         pool: Token-grid pooling factor applied to every frame's features.
         passes: Counters to update.
         dims: Action dims the label's MSE averages over (None = all; :func:`prefix_mse`).
+        noise_samples: Â_j is the mean of this many flow-noise draws (:func:`predict_mean`).
+        reference: (T - H + 1, H, action_dim) chunks in robot units that stand for Â_j instead of the
+            policy's (the scripted expert's: ``labels=expert``); every frame's features then come from
+            ``policy.vision_encoder()``, and the policy predicts nothing.
+        event_frames: Label with :func:`annotated_scores` of these marked frames instead (``labels=annotated``;
+            features as with ``reference``).
 
     Yields:
         Chunks covering frames 0 .. T-1 once each, in order; anchor chunks carry their labels.
@@ -215,12 +248,19 @@ def label_episode(policy: Policy, frames: Sequence[dict], actions: np.ndarray, e
         raise ValueError(f"episode {episode}: {num_frames} frames, shorter than the chunk size {horizon}")
     demo = normalized(policy, demo_chunks(actions, horizon))
     n_anchor = num_anchors(num_frames, horizon)
+    if reference is not None and len(reference) != n_anchor:
+        raise ValueError(f"episode {episode}: {len(reference)} reference chunks for {n_anchor} anchors")
+    encoder = CountingEncoder(policy, passes)
     for start in range(0, n_anchor, batch_size):
         js = np.arange(start, min(start + batch_size, n_anchor))
-        pred, feats = predict(policy, [frames[j] for j in js], [anchor_seed(base_seed, episode, int(j)) for j in js],
-                              passes)
-        yield EpisodeChunk(js, pool_tokens(feats, pool), js, prefix_mse(demo[js], pred, num_k, dims))
-    encoder = CountingEncoder(policy, passes)
+        if reference is None and event_frames is None:
+            pred, feats = predict_mean(policy, [frames[j] for j in js], js, episode, base_seed, noise_samples, passes)
+            scores = prefix_mse(demo[js], pred, num_k, dims)
+        else:
+            feats = encoder(stack_images([frames[j] for j in js], policy.cameras))
+            scores = annotated_scores(js, num_k, event_frames) if event_frames is not None else \
+                prefix_mse(demo[js], normalized(policy, reference[js]), num_k, dims)
+        yield EpisodeChunk(js, pool_tokens(feats, pool), js, scores)
     for start in range(n_anchor, num_frames, batch_size):
         fs = np.arange(start, min(start + batch_size, num_frames))
         feats = encoder(stack_images([frames[f] for f in fs], policy.cameras))
@@ -241,14 +281,15 @@ class LiteralPairs:
 
 def label_episode_literal(policy: Policy, frames: Sequence[dict], actions: np.ndarray, episode: int,
                           base_seed: int, delay_steps: int, pool: int = 1,
-                          passes: Passes | None = None, dims: Sequence[int] | None = None) -> LiteralPairs:
+                          passes: Passes | None = None, dims: Sequence[int] | None = None,
+                          noise_samples: int = 1) -> LiteralPairs:
     """Algorithm 1 as written, for checking the fast path.
 
     Per anchor j: Â_j from a batch-1 policy call with the same seeded noise; z_anchor =
     E_vis(I_j); then for every k a fresh z_{j+k} = E_vis(I_{j+k}) (the H - d frames of one anchor
     go through the encoder as one batch: the same encodings, fewer calls) and
     e = mean((A_j[:k] - Â_j[:k]) ** 2) computed on the slice, no cumulative sum (over the action
-    dims ``dims``, None = all).
+    dims ``dims``, None = all); Â_j averages ``noise_samples`` draws as the fast path's.
     """
     passes = passes if passes is not None else Passes()
     horizon, num_k = policy.chunk_size, policy.chunk_size - delay_steps
@@ -259,7 +300,7 @@ def label_episode_literal(policy: Policy, frames: Sequence[dict], actions: np.nd
     rows: dict[str, list] = {n: [] for n in ("anchor_frame", "current_frame", "k", "score", "z_anchor", "z_current")}
     for j in range(num_anchors(len(frames), horizon)):
         demo_j = normalized(policy, np.asarray(actions)[j:j + horizon])
-        pred_j, _ = predict(policy, [frames[j]], [anchor_seed(base_seed, episode, j)], passes)
+        pred_j, _ = predict_mean(policy, [frames[j]], [j], episode, base_seed, noise_samples, passes)
         z_anchor = pool_tokens(encoder(stack_images([frames[j]], policy.cameras))[0], pool)
         z_now = pool_tokens(encoder(stack_images([frames[j + k] for k in range(1, num_k + 1)], policy.cameras)),
                             pool)

@@ -64,6 +64,8 @@ EPISODES_SCHEMA = pa.schema([
     pa.field("condition", pa.string(), nullable=False),
     pa.field("num_frames", pa.int32(), nullable=False),
     pa.field("perturbation_frames", pa.list_(pa.int32()), nullable=False),
+    # the frames where a distractor started (a scene change that needs no reaction; empty without)
+    pa.field("distractor_frames", pa.list_(pa.int32()), nullable=False),
 ])
 SCHEMAS = {"features": FEATURES_SCHEMA, "pairs": PAIRS_SCHEMA}
 
@@ -149,7 +151,9 @@ def pairs_table(episode: int, task: str, condition: str, anchors: Iterable[int],
 
 def episodes_table(episodes: list[dict]) -> pa.Table:
     """The episodes table from dicts with the keys of :data:`EPISODES_SCHEMA`."""
-    cols = {f.name: [e[f.name] for e in episodes] for f in EPISODES_SCHEMA}
+    # (a marker of a build from before distractors has no distractor_frames: none)
+    cols = {f.name: [e.get(f.name, []) if f.name == "distractor_frames" else e[f.name] for e in episodes]
+            for f in EPISODES_SCHEMA}
     return pa.Table.from_pydict(cols, schema=EPISODES_SCHEMA)
 
 

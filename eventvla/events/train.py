@@ -188,16 +188,19 @@ def predict_pairs(model, store, episodes: np.ndarray, anchors: np.ndarray, curre
     return out
 
 
-def event_pair_mask(pairs: dict[str, np.ndarray], episodes: list[dict], delay_frames: int) -> np.ndarray:
+def event_pair_mask(pairs: dict[str, np.ndarray], episodes: list[dict], delay_frames: int,
+                    frames_key: str = "perturbation_frames", conditions: tuple[str, ...] = ("dynamic",)) -> np.ndarray:
     """Pairs whose current frame lies after a perturbation plus the reaction delay.
 
     A pair (anchor j, current t) of a dynamic episode is positive when some perturbation frame p of
-    its episode has j <= p and t >= p + delay_frames.
+    its episode has j <= p and t >= p + delay_frames. ``frames_key="distractor_frames"`` with every
+    condition marks the pairs after a distractor by the same rule (:func:`distractor_pair_mask`).
     """
-    pert = {int(e["episode_index"]): list(e["perturbation_frames"] or []) for e in episodes
-            if e["condition"] == "dynamic"}
+    pert = {int(e["episode_index"]): list(e.get(frames_key) or []) for e in episodes if e["condition"] in conditions}
     mask = np.zeros(len(pairs["anchor_frame"]), dtype=bool)
     for ep, frames in pert.items():
+        if not frames:
+            continue
         sel = pairs["episode_index"] == ep
         if not sel.any():
             continue
@@ -207,6 +210,15 @@ def event_pair_mask(pairs: dict[str, np.ndarray], episodes: list[dict], delay_fr
             hit |= (a <= p) & (t >= p + delay_frames)
         mask[np.flatnonzero(sel)] = hit
     return mask
+
+
+def distractor_pair_mask(pairs: dict[str, np.ndarray], episodes: list[dict], delay_frames: int,
+                         positives: np.ndarray) -> np.ndarray:
+    """Pairs after a distractor (a scene change that needs no reaction; static or dynamic episodes) by
+    :func:`event_pair_mask`'s rule, and after no perturbation (``positives``): the negatives a learned
+    estimator should tell from the events."""
+    after = event_pair_mask(pairs, episodes, delay_frames, "distractor_frames", ("static", "dynamic"))
+    return after & ~positives
 
 
 _TRAIN_COLUMNS = ("episode_index", "anchor_frame", "current_frame", "score")
@@ -243,8 +255,10 @@ def loss_fn(pred_log, target_log, kind: str, delta: float):
 
 
 def evaluate(model, store, val: dict[str, np.ndarray], positives: np.ndarray, cfg: TrainDecoderConfig,
-             scale: float) -> dict[str, Any]:
-    """Validation metrics: regression error, Spearman with the label, event-detection AUROC."""
+             scale: float, distractors: np.ndarray | None = None) -> dict[str, Any]:
+    """Validation metrics: regression error, Spearman with the label, event-detection AUROC; with
+    distractor pairs (:func:`distractor_pair_mask`), per task also the AUROC of event against distractor
+    pairs and of distractor against the other static pairs, the decoder's and the label's."""
     import torch
 
     pred = predict_pairs(model, store, val["episode_index"], val["anchor_frame"], val["current_frame"],
@@ -273,21 +287,43 @@ def evaluate(model, store, val: dict[str, np.ndarray], positives: np.ndarray, cf
                                  "spearman": spearman(pred[sel], label[sel]),
                                  "n_event_pairs": int((positives & sel).sum()),
                                  "n_static_pairs": int((static & sel).sum())}
+        if distractors is not None and distractors.any():
+            out["per_task"][task].update(distractor_aurocs(pred, label, positives & sel, distractors & sel,
+                                                           static & ~distractors & sel))
     return out
 
 
-def featdist_metrics(store, pairs: dict[str, np.ndarray], positives: np.ndarray) -> dict[str, Any]:
+def distractor_aurocs(pred: np.ndarray, label: np.ndarray, events: np.ndarray, distractors: np.ndarray,
+                      still: np.ndarray) -> dict[str, Any]:
+    """How the decoder (``pred``) and Algorithm 1's label tell events from distractors: AUROC of event
+    against distractor pairs (1 = every event scores above every distractor), and of distractor against
+    static pairs without one (0.5 = a distractor looks like nothing happened, as it should)."""
+    return {"auroc_event_vs_distractor": auroc(pred[events], pred[distractors]),
+            "label_auroc_event_vs_distractor": auroc(label[events], label[distractors]),
+            "auroc_distractor_vs_static": auroc(pred[distractors], pred[still]),
+            "label_auroc_distractor_vs_static": auroc(label[distractors], label[still]),
+            "n_distractor_pairs": int(distractors.sum())}
+
+
+def featdist_metrics(store, pairs: dict[str, np.ndarray], positives: np.ndarray,
+                     distractors: np.ndarray | None = None) -> dict[str, Any]:
     """Held-out AUROC (post-perturbation vs static pairs) of the training-free feature distance, per
-    task and camera subset (``{"per_task": {task: {subset: auroc}}}``; :mod:`eventvla.events.featdist`)."""
+    task and camera subset (``{"per_task": {task: {subset: auroc}}}``; :mod:`eventvla.events.featdist`);
+    with distractor pairs also ``{"event_vs_distractor": {task: {subset: auroc}}}``."""
     from eventvla.events.featdist import camera_subsets, pair_camera_ms, subset_aurocs
 
     ms = pair_camera_ms(store, pairs)
     static = pairs["condition"] == "static"
     subsets = camera_subsets(store.cameras)
-    return {"score": "RMS feature difference (anchor vs current), policy vision features",
-            "per_task": {task: subset_aurocs(ms, positives & (pairs["task"] == task), static & (pairs["task"] == task),
-                                             subsets)
-                         for task in sorted(set(pairs["task"].tolist()))}}
+    tasks = sorted(set(pairs["task"].tolist()))
+    out = {"score": "RMS feature difference (anchor vs current), policy vision features",
+           "per_task": {task: subset_aurocs(ms, positives & (pairs["task"] == task), static & (pairs["task"] == task),
+                                            subsets) for task in tasks}}
+    if distractors is not None and distractors.any():
+        out["event_vs_distractor"] = {task: subset_aurocs(ms, positives & (pairs["task"] == task),
+                                                          distractors & (pairs["task"] == task), subsets)
+                                      for task in tasks}
+    return out
 
 
 # ------------------------------------------------------------------------------------------ stage
@@ -359,6 +395,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
     atomic_write_json(out / "split.json", {"seed": cfg.seed, "val_fraction": cfg.val_fraction, **split})
     val = load_pairs(store, split["val"], cfg.val_anchor_stride)
     positives = event_pair_mask(val, store.episodes, delay_frames)
+    distractors = distractor_pair_mask(val, store.episodes, delay_frames, positives)
 
     torch.manual_seed(cfg.seed)
     model = EventDecoder(dcfg)
@@ -408,7 +445,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
             if state["step"] % cfg.eval_every == 0 or last:
                 metrics = {"step": state["step"], "epoch": state["epoch"], "lr": sched.get_last_lr()[0],
                            "train_loss": float(np.mean(running)) if running else float("nan"),
-                           **evaluate(model, store, val, positives, cfg, scale)}
+                           **evaluate(model, store, val, positives, cfg, scale, distractors)}
                 running = []
                 history.append(metrics)
                 atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(m) + "\n" for m in history))
@@ -427,7 +464,7 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
         return {**metrics, "step": state["step"], "complete": False}
 
     # the training-free row beside it, on the same held-out pairs (eventvla.events.featdist)
-    metrics["featdist"] = featdist_metrics(store, val, positives)
+    metrics["featdist"] = featdist_metrics(store, val, positives, distractors)
     manifest_path = Path(cfg.events_dir) / "manifest.json"
     metadata = {"score_scale": scale, "loss": cfg.loss, "steps": state["step"], "seed": cfg.seed,
                 "split": split, "fps": fps, "reaction_delay_frames": delay_frames,

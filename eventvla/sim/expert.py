@@ -102,20 +102,33 @@ class ExpertChunks:
         if t >= len(self.scenes):
             raise RuntimeError(f"expert asked for tick {t} but saw {len(self.scenes)} ticks: wrap the env with "
                                "ExpertChunks.watch(env)")
-        obs = request.observation
-        mind = self._mind_at(t)
-        minds, actions = [], []
-        state = np.asarray(obs.state, np.float32)
-        for k in range(self.horizon):
-            seen = self.scenes[max(0, min(t + k - self.delay_steps, t))]
-            imagined = dataclasses.replace(obs, t=(t + k) / CONTROL_HZ, state=state)
-            minds.append(mind.clone())
-            action = mind.command(imagined, seen)
-            actions.append(action)
-            # the operator imagines the robot following the command; the gripper reading stays as measured
-            state = np.array([*action[:3], obs.state[3]], np.float32)
+        actions, minds = imagine_chunk(self._mind_at(t), request.observation, t, self.scenes, self.horizon,
+                                       self.delay_steps)
         self._plan_tick, self._plan_minds = t, minds
-        return ChunkResult(actions=np.asarray(actions, np.float32))
+        return ChunkResult(actions=actions)
+
+
+def imagine_chunk(mind: ScriptedTeleop, obs: Any, tick: int, scenes: list[dict[str, np.ndarray]], horizon: int,
+                  delay_steps: int, keep_minds: bool = True) -> tuple[np.ndarray, list[ScriptedTeleop]]:
+    """The H commands the operator ``mind`` would give from ``tick`` on, planned from the scene as perceived at
+    the request: step k sees ``scenes[min(tick + k - delay_steps, tick)]`` (nothing after the request).
+
+    ``mind`` is advanced through the plan (pass a clone to keep it). Returns the (H, 4) float32 commands
+    and the mind before each step (:class:`ExpertChunks` carries the plan's mind over to the next request;
+    ``keep_minds=False`` keeps none: a clone costs more than the step).
+    """
+    minds, actions = [], []
+    state = np.asarray(obs.state, np.float32)
+    for k in range(horizon):
+        seen = scenes[max(0, min(tick + k - delay_steps, tick))]
+        imagined = dataclasses.replace(obs, t=(tick + k) / CONTROL_HZ, state=state)
+        if keep_minds:
+            minds.append(mind.clone())
+        action = mind.command(imagined, seen)
+        actions.append(action)
+        # the operator imagines the robot following the command; the gripper reading stays as measured
+        state = np.array([*action[:3], obs.state[3]], np.float32)
+    return np.asarray(actions, np.float32), minds
 
 
 class PerturbationOracle:

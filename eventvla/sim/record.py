@@ -86,6 +86,22 @@ class DartNoise:
     tau_s: float = 0.4
 
 
+class DartOffsets:
+    """The DART offset of one episode (:class:`DartNoise`): an Ornstein-Uhlenbeck process at the control
+    rate on a random stream of its own, seeded by the episode's seed (a re-simulation draws the same)."""
+
+    def __init__(self, dart: DartNoise, seed: int):
+        self.on, self.sigma_m = dart.sigma_m > 0, float(dart.sigma_m)
+        self.rng = np.random.default_rng([int(seed), 15485863])
+        self.keep = float(np.exp(-1.0 / (CONTROL_HZ * dart.tau_s)))
+        self.offset = np.zeros(3)
+
+    def step(self) -> np.ndarray:
+        """The next control step's xyz offset (m)."""
+        self.offset = self.keep * self.offset + np.sqrt(1 - self.keep**2) * self.sigma_m * self.rng.standard_normal(3)
+        return self.offset
+
+
 @dataclass(frozen=True)
 class RecordConfig:
     """What ``eventvla sim record`` records.
@@ -243,9 +259,7 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
     info["instruction"] = obs.instruction
     msgs.append(Message("/episode/info", ns(0.0), text=json.dumps(info, sort_keys=True)))
     n_events, n_distractors, last_cmd = 0, 0, None
-    dart_rng = np.random.default_rng([job.seed, 15485863])  # the DART offset only
-    keep = float(np.exp(-1.0 / (CONTROL_HZ * cfg.dart.tau_s)))
-    offset = np.zeros(3)
+    dart = DartOffsets(cfg.dart, job.seed)
     while True:
         for cam, img in obs.images.items():
             msgs.append(Message(f"/camera/{cam}/compressed", ns(obs.t), ns(obs.t) + _jitter(rng, cfg.stamp_jitter_ms),
@@ -267,8 +281,8 @@ def run_episode(cfg: RecordConfig, job: Job) -> tuple[list[Message], dict]:
         msgs.append(joints("/teleop/command", obs.t, action, cmd_vel))
         last_cmd = action
         executed = action
-        if cfg.dart.sigma_m > 0:
-            offset = keep * offset + np.sqrt(1 - keep**2) * cfg.dart.sigma_m * dart_rng.standard_normal(3)
+        if dart.on:
+            offset = dart.step()
             msgs.append(joints("/teleop/dart_offset", obs.t, [*offset, 0.0], np.zeros(4)))
             executed = np.array([*(action[:3] + offset), action[3]], np.float32)
         obs = world.step(executed)

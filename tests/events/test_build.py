@@ -224,3 +224,28 @@ def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(reference, tiny_d
     resumed = build_events(_cfg(tiny_dataset, tiny_checkpoint, target))
     assert resumed["shards"] == ref_manifest["shards"]
     assert EventStore(out).pairs().equals(EventStore(target).pairs())
+
+
+def test_label_levers_are_recorded_and_checked(reference, tiny_dataset, tiny_checkpoint, tmp_path):
+    """labels=annotated labels from the sidecar's perturbation markers (1 once the marker is between anchor and
+    current frame), noise_samples is recorded; a rig without markers, a bad lever or literal=true with
+    another label source is refused before anything is written."""
+    out, manifest = reference
+    assert (manifest["labels"], manifest["noise_samples"]) == ("algorithm1", 1)
+    m = build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "ann", labels="annotated", episodes=[0, 1]))
+    assert m["labels"] == "annotated"
+    store = EventStore(tmp_path / "ann")
+    marker = next(e["perturbation_frames"][0] for e in store.episodes if e["episode_index"] == 1)
+    pairs = store.pairs([1])
+    a, c, score = (pairs[n].to_numpy() for n in ("anchor_frame", "current_frame", "score"))
+    np.testing.assert_array_equal(score, ((a < marker) & (c >= marker)).astype(np.float32))
+    assert set(store.pairs([0])["score"].to_numpy().tolist()) == {0.0}  # a static episode: no marker
+    np.testing.assert_allclose(store.episode_features(1), EventStore(out).episode_features(1), atol=1e-4)
+    assert build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "k2", noise_samples=2,
+                             episodes=[0]))["noise_samples"] == 2
+    for kw, why in (({"labels": "annotated", "episodes": [0]}, "no selected episode"),
+                    ({"labels": "oracle"}, "labels='oracle'"), ({"noise_samples": 0}, "noise_samples=0"),
+                    ({"labels": "annotated", "literal": True}, "literal=true")):
+        with pytest.raises(BuildEventsError, match=why):
+            build_events(_cfg(tiny_dataset, tiny_checkpoint, tmp_path / "bad", **kw))
+        assert not (tmp_path / "bad").exists()

@@ -118,3 +118,48 @@ def test_short_episode_is_refused(episode):
     policy, frames, actions = episode
     with pytest.raises(ValueError, match="shorter than the chunk size"):
         next(L.label_episode(policy, [frames[i] for i in range(5)], actions[:5], 1, 0, D))
+
+
+def _scores(chunks) -> np.ndarray:
+    return np.concatenate([c.scores for c in chunks if c.scores is not None])
+
+
+def test_noise_samples_average_the_seeded_draws(episode):
+    """K = 2: Â_j is the mean of the draws seeded by sample 0 (the single draw's seed) and sample 1, so the
+    label equals the prefix MSE against the mean of two literal predictions; K = 1 is the label of before."""
+    policy, frames, actions = episode
+    one = _scores(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=8))
+    np.testing.assert_array_equal(one, _scores(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=8,
+                                                               noise_samples=1)))
+    passes = L.Passes()
+    two = _scores(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=8, noise_samples=2, passes=passes))
+    n_anchor = LENGTHS[1] - policy.chunk_size + 1
+    assert passes.policy_frames == 2 * n_anchor  # two draws per anchor
+    js = list(range(n_anchor))
+    batch = [frames[j] for j in js]
+    first, _ = L.predict(policy, batch, [L.anchor_seed(7, 1, j) for j in js], L.Passes())
+    second, _ = L.predict(policy, batch, [L.anchor_seed(7, 1, j, 1) for j in js], L.Passes())
+    demo = L.normalized(policy, L.demo_chunks(actions, policy.chunk_size))
+    np.testing.assert_allclose(two, L.prefix_mse(demo, (first + second) / 2, policy.chunk_size - D), atol=1e-6)
+    assert np.abs(two - one).max() > 1e-5 and L.anchor_seed(7, 1, 0, 1) != L.anchor_seed(7, 1, 0)
+
+
+def test_reference_chunks_and_annotated_markers_label_without_predicting(episode):
+    policy, frames, actions = episode
+    horizon, num_k = policy.chunk_size, policy.chunk_size - D
+    n_anchor = LENGTHS[1] - horizon + 1
+    demo = L.demo_chunks(actions, horizon)
+    passes = L.Passes()
+    exact = _scores(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=4, reference=demo, passes=passes))
+    assert exact.shape == (n_anchor, num_k) and np.abs(exact).max() < 1e-10  # the demonstration itself: no error
+    assert passes.policy_calls == 0 and passes.encoder_frames == LENGTHS[1]
+    off = demo + np.array([0.0, 0.01, 0.0, 0.0], np.float32)  # a constant offset in y: the same error at every k
+    shifted = _scores(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=4, reference=off))
+    assert shifted.min() > 0 and np.allclose(shifted, shifted[0, 0])
+    marked = _scores(L.label_episode(policy, frames, actions, 1, 7, D, batch_size=4, event_frames=[6]))
+    # 1 where the marker falls after the anchor and by the current frame: j < 6 <= j + k
+    expected = np.array([[float(j < 6 <= j + k) for k in range(1, num_k + 1)] for j in range(n_anchor)])
+    np.testing.assert_array_equal(marked, expected)
+    assert marked.sum() > 0 and (marked == 0).any()
+    with pytest.raises(ValueError, match="reference chunks"):
+        next(L.label_episode(policy, frames, actions, 1, 7, D, reference=demo[:2]))

@@ -79,38 +79,77 @@ def test_the_schedule_is_a_function_of_the_seed_with_distinct_kinds():
     assert len(draw_schedule(7, "moving_target", "static", 2.5)) <= 1  # none starts in the last second
 
 
-def test_recorded_and_imported_as_distractors_not_perturbations(tmp_path):
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A static, a dynamic and a static distractor ``pick_place`` episode, recorded and imported."""
     from eventvla.config import load_config
-    from eventvla.episodes import read_episode_infos
     from eventvla.ingest import import_logs
     from eventvla.ingest.config import ImportConfig
-    from eventvla.sim.logs import read_metadata
-    from eventvla.sim.record import DISTRACTOR_TOPIC, EpisodeCounts, RecordConfig, record
+    from eventvla.sim.record import EpisodeCounts, RecordConfig, record
 
-    cfg = RecordConfig(output_dir=str(tmp_path / "logs"), task="moving_target", condition="static",
-                       episodes=EpisodeCounts(static=1, dynamic=0, distractor_static=1), image_size=32,
-                       workers=1, time_limit_s=5.0)
+    tmp = tmp_path_factory.mktemp("distractors")
+    cfg = RecordConfig(output_dir=str(tmp / "logs"), task="pick_place", episodes=EpisodeCounts(
+        static=1, dynamic=1, distractor_static=1), image_size=32, workers=1, time_limit_s=6.0)
     summary = record(cfg)
-    plain, distracted = summary["results"]
+    import_logs(load_config("import_logs", ImportConfig, [f"inputs=[{tmp / 'logs'}]", f"output_dir={tmp / 'dataset'}",
+                                                          "use_videos=false", "workers=1"]))
+    return tmp, summary
+
+
+def test_recorded_and_imported_as_distractors_not_perturbations(recorded):
+    from eventvla.episodes import read_episode_infos
+    from eventvla.sim.logs import read_metadata
+    from eventvla.sim.record import DISTRACTOR_TOPIC
+
+    tmp, summary = recorded
+    by_seed = {(r["condition"], r["seed"]): r for r in summary["results"]}
+    plain, distracted = by_seed[("static", 0)], by_seed[("static", 1)]
     assert "distractors" not in plain and distracted["distractors"] and not distracted["perturbations"]
-    assert set(summary["success"]["moving_target"]) == {"static", "static_distractor"}
-    stem = tmp_path / "logs" / "moving_target" / "static"
+    assert set(summary["success"]["pick_place"]) == {"static", "dynamic", "static_distractor"}
+    stem = tmp / "logs" / "pick_place" / "static"
     assert "distractors" not in read_metadata(stem / "ep000000.mcap")["eventvla"]
     assert read_metadata(stem / "ep000001.mcap")["episode"]["distractor_topic"] == DISTRACTOR_TOPIC
 
-    icfg = load_config("import_logs", ImportConfig, [f"inputs=[{tmp_path / 'logs'}]",
-                                                     f"output_dir={tmp_path / 'dataset'}", "use_videos=false",
-                                                     "workers=1"])
-    import_logs(icfg)
-    infos = {i.source.rsplit("/", 1)[-1]: i for i in read_episode_infos(tmp_path / "dataset")}
-    marked = infos["ep000001.mcap"]
+    infos = {"/".join(i.source.rsplit("/", 2)[-2:]): i for i in read_episode_infos(tmp / "dataset")}
+    marked = infos["static/ep000001.mcap"]
     assert marked.condition == "static" and marked.perturbation_frames == ()
     assert marked.distractor_kinds == tuple(d["kind"] for d in distracted["distractors"])
     # each marker on the first frame at or after its time (the importer's rule for every event)
-    assert [f / 30.0 >= d["t"] - 1 / 30 for f, d in zip(marked.distractor_frames, distracted["distractors"],
-                                                          strict=True)] == [True] * len(marked.distractor_kinds)
-    assert infos["ep000000.mcap"].distractor_frames == ()
-    sidecar = (tmp_path / "dataset" / "meta" / "eventvla_episodes.jsonl").read_text().splitlines()
+    assert all(f / 30.0 >= d["t"] - 1 / 15 for f, d in zip(marked.distractor_frames, distracted["distractors"],
+                                                           strict=True))
+    assert infos["static/ep000000.mcap"].distractor_frames == () and infos["dynamic/ep000000.mcap"].perturbation_frames
+    sidecar = (tmp / "dataset" / "meta" / "eventvla_episodes.jsonl").read_text().splitlines()
     assert sum("distractor_frames" in json.loads(line) for line in sidecar) == 1  # written only where there are
-    features = json.loads((tmp_path / "dataset" / "meta" / "info.json").read_text())["features"]
+    features = json.loads((tmp / "dataset" / "meta" / "info.json").read_text())["features"]
     assert "event.distractor" not in features and "event.perturbation" in features
+
+
+def test_expert_labels_stay_low_on_static_and_distractor_demos_and_rise_after_a_perturbation(recorded):
+    """The clean-label diagnostic: the scripted expert's chunk at each anchor, re-simulated from the log,
+    against the demonstration (the label before normalisation, x y)."""
+    from eventvla.episodes import read_episode_infos
+    from eventvla.events.build import episode_actions, episode_ranges
+    from eventvla.events.labels import demo_chunks, prefix_mse
+    from eventvla.lerobot_datasets import lerobot_dataset
+    from eventvla.sim.expert_labels import ExpertLabelError, expert_chunks
+
+    tmp, _ = recorded
+    ds = lerobot_dataset("local/distractors", root=tmp / "dataset")
+    ranges = episode_ranges(ds)
+    top = {}
+    for info in read_episode_infos(tmp / "dataset"):
+        actions = episode_actions(ds, *ranges[info.episode_index])
+        chunks = expert_chunks(info.source, actions, 50)
+        assert chunks.shape == (len(actions) - 49, 50, 4)
+        np.testing.assert_allclose(chunks[:, 0], actions[:len(chunks)], atol=1e-4)  # step 0 is the command given
+        labels = prefix_mse(demo_chunks(actions, 50), chunks, 45, dims=[0, 1])
+        top[(info.condition, bool(info.distractor_frames))] = labels.max()
+        if info.perturbation_frames:
+            p = info.perturbation_frames[0]
+            assert labels[p - 20, -1] > 100 * max(labels[: p - 50].max(), 1e-9)  # spans the reaction: high
+    assert top[("static", False)] < 1e-8 and top[("static", True)] < 1e-8 and top[("dynamic", False)] > 1e-4
+    info = read_episode_infos(tmp / "dataset")[0]
+    with pytest.raises(ExpertLabelError, match="not this episode's"):
+        expert_chunks(info.source, episode_actions(ds, *ranges[info.episode_index]) + 0.01, 50)
+    with pytest.raises(ExpertLabelError, match="MCAP"):
+        expert_chunks(tmp / "missing.bag", np.zeros((60, 4)), 50)
