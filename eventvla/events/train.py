@@ -49,7 +49,7 @@ class TrainDecoderConfig:
         events_dir: Output of ``eventvla build-events``.
         output_dir: Where the decoder, metrics and checkpoints go.
         seed: Seeds the split, the initialisation and the pair order.
-        val_fraction: Fraction of each (task, condition)'s episodes held out for validation
+        val_fraction: Fraction of each (task, condition[, with distractors])'s episodes held out for validation
             (at least one when the group has two or more episodes).
         decoder: Architecture (shape fields and ``score_scale`` 0 = from the data).
         loss: ``huber`` or ``mse``, on ``log1p(score / score_scale)``.
@@ -107,16 +107,19 @@ class TrainDecoderConfig:
 
 # ------------------------------------------------------------------------------------------ data
 def split_episodes(episodes: list[dict], val_fraction: float, seed: int) -> dict[str, list[int]]:
-    """Episode-level train/validation split, stratified by (task, condition), seeded.
+    """Episode-level train/validation split, stratified by (task, condition, with distractors or not), seeded.
 
     Returns:
         ``{"train": [...], "val": [...]}`` sorted episode indices.
     """
     if not 0.0 <= val_fraction < 1.0:
         raise DecoderError(f"val_fraction = {val_fraction}: expected 0 <= val_fraction < 1")
-    groups: dict[tuple[str, str], list[int]] = {}
+    groups: dict[tuple[str, ...], list[int]] = {}
     for e in episodes:
-        groups.setdefault((e["task"], e["condition"]), []).append(int(e["episode_index"]))
+        # episodes with distractors are a group of their own, so that validation holds some (a split of data
+        # without them is the one of before)
+        key = (e["task"], e["condition"]) + (("distractor",) if e.get("distractor_frames") else ())
+        groups.setdefault(key, []).append(int(e["episode_index"]))
     train, val = [], []
     for key in sorted(groups):
         eps = sorted(groups[key])

@@ -19,7 +19,10 @@ SHAPE = (2, 4, 8)  # n_cams, tokens (2 x 2 grid), width
 REACT = 3  # frames between a perturbation and the demonstrator's reaction in the labels
 
 
-def episode_arrays(ep: int, condition: str, num_frames: int, perturbations: list[int], seed: int = 0):
+def episode_arrays(ep: int, condition: str, num_frames: int, perturbations: list[int], seed: int = 0,
+                   distractors: tuple[int, ...] = ()):
+    """Features with planted channels that a perturbation shifts (and the labels follow, after REACT) and,
+    for a distractor, other channels that shift while the labels do not (nobody reacts)."""
     rng = np.random.default_rng([seed, ep])
     base = rng.standard_normal(SHAPE) * 0.5
     pos = np.zeros(num_frames)
@@ -27,6 +30,8 @@ def episode_arrays(ep: int, condition: str, num_frames: int, perturbations: list
         pos[p + 1:] += rng.choice([-1.0, 1.0]) * rng.uniform(1.5, 2.5)  # visible from the frame after p
     feats = base[None] + rng.standard_normal((num_frames, *SHAPE)) * 0.1
     feats[:, :, :, :2] += pos[:, None, None, None]  # planted channels, every camera and token
+    for q in distractors:
+        feats[q + 1:, :, :, 2:4] += 2.0  # a visible change that needs no reaction: no label moves
     # What the demonstrator has reacted to by frame t: a perturbation at p shows from t = p + REACT.
     seen = np.concatenate([np.zeros(REACT - 1), pos])[:num_frames]
     anchors = np.arange(num_frames - H + 1)
@@ -42,7 +47,7 @@ def build(out, episodes: list[dict], seed: int = 0):
     writer = RankWriter(out, 0, 1, ShardLayout(row_group_bytes=20_000, max_file_bytes=200_000))
     for group, info in enumerate(episodes):
         feats, anchors, scores = episode_arrays(info["episode_index"], info["condition"], info["num_frames"],
-                                                info["perturbation_frames"], seed)
+                                                info["perturbation_frames"], seed, info.get("distractor_frames", ()))
         with writer.group(group, [info]) as g:
             g.write_features(feature_table(info["episode_index"], range(info["num_frames"]), CAMS, feats))
             g.write_pairs(pairs_table(info["episode_index"], info["task"], info["condition"], anchors, scores, H, D))
@@ -52,14 +57,17 @@ def build(out, episodes: list[dict], seed: int = 0):
     return out
 
 
-def episodes_spec(tasks=("pick_place",), n_static: int = 4, n_dynamic: int = 4, num_frames: int = 40):
-    """Episode dicts: per task ``n_static`` static and ``n_dynamic`` dynamic episodes."""
+def episodes_spec(tasks=("pick_place",), n_static: int = 4, n_dynamic: int = 4, num_frames: int = 40,
+                  n_distractor: int = 0):
+    """Episode dicts: per task ``n_static`` static and ``n_dynamic`` dynamic episodes, then ``n_distractor``
+    static episodes with distractors (``distractor_frames``)."""
     eps, idx = [], 0
     for task in tasks:
-        for cond, n in (("static", n_static), ("dynamic", n_dynamic)):
+        for cond, n, distracted in (("static", n_static, False), ("dynamic", n_dynamic, False),
+                                    ("static", n_distractor, True)):
             for i in range(n):
                 pert = [8 + 2 * (i % 3), 24 + 2 * (i % 3)] if cond == "dynamic" else []
                 eps.append({"episode_index": idx, "task": task, "condition": cond, "num_frames": num_frames,
-                            "perturbation_frames": pert})
+                            "perturbation_frames": pert, **({"distractor_frames": [10 + i % 3, 26]} if distracted else {})})
                 idx += 1
     return eps

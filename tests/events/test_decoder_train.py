@@ -15,6 +15,7 @@ from eventvla.events.metrics import auroc, rankdata, spearman
 from eventvla.events.shards import EventStore
 from eventvla.events.train import (
     TrainDecoderConfig,
+    distractor_pair_mask,
     event_pair_mask,
     load_pairs,
     predict_pairs,
@@ -73,6 +74,32 @@ def test_event_positives_follow_the_perturbation_plus_delay():
     assert event_pair_mask(pairs, eps, delay_frames=3).tolist() == [True, True, False, False, False, False]
 
 
+def test_distractor_pairs_follow_a_distractor_and_no_perturbation():
+    pairs = {"episode_index": np.array([0, 0, 0, 1, 1]), "anchor_frame": np.array([5, 5, 12, 2, 2]),
+             "current_frame": np.array([9, 14, 14, 9, 4])}
+    eps = [{"episode_index": 0, "condition": "dynamic", "perturbation_frames": [10], "distractor_frames": [6]},
+           {"episode_index": 1, "condition": "static", "perturbation_frames": []}]
+    positives = event_pair_mask(pairs, eps, delay_frames=3)
+    assert positives.tolist() == [False, True, False, False, False]
+    # after the distractor at 6 (anchor <= 6, current >= 9) and no perturbation: row 0 only; an episode
+    # without distractor_frames (a build from before them) has none
+    assert distractor_pair_mask(pairs, eps, 3, positives).tolist() == [True, False, False, False, False]
+
+
+def test_distractor_aurocs_of_decoder_label_and_feature_distance(tmp_path):
+    """With distractor demos the final metrics say how decoder, label and feature distance tell events from
+    distractors; the fixture's labels ignore the distractors (AUROC 1 against events, 0.5 against still pairs)
+    while its features move with them."""
+    events = fx.build(tmp_path / "events", fx.episodes_spec(n_static=3, n_dynamic=5, n_distractor=3))
+    metrics = train_decoder(_cfg(events, tmp_path / "dec", steps=20, eval_every=20, checkpoint_every=20))
+    block = metrics["per_task"]["pick_place"]
+    assert block["n_distractor_pairs"] > 0 and block["label_auroc_event_vs_distractor"] > 0.95
+    assert 0.3 < block["label_auroc_distractor_vs_static"] < 0.7
+    assert np.isfinite(block["auroc_event_vs_distractor"]) and np.isfinite(block["auroc_distractor_vs_static"])
+    fd = metrics["featdist"]["event_vs_distractor"]["pick_place"]
+    assert set(fd) == set(metrics["featdist"]["per_task"]["pick_place"]) and all(np.isfinite(list(fd.values())))
+
+
 def test_trains_on_shards_learns_and_writes_artifacts(events, tmp_path):
     cfg = _cfg(events, tmp_path / "dec")
     metrics = train_decoder(cfg)
@@ -85,6 +112,8 @@ def test_trains_on_shards_learns_and_writes_artifacts(events, tmp_path):
     for key in ("val_loss", "mae_log", "rmse_log", "spearman", "auroc_event_vs_static", "n_event_pairs"):
         assert np.isfinite(metrics[key]), key
     assert metrics["n_event_pairs"] > 0 and metrics["n_static_pairs"] > 0
+    assert "event_vs_distractor" not in metrics["featdist"]  # no distractor demos: no distractor metrics
+    assert not any("distractor" in key for block in metrics["per_task"].values() for key in block)
     assert metrics["auroc_event_vs_static"] >= 0.9
     # The saved decoder reproduces the validation scores; its metadata carries the split and scale.
     model, dcfg, meta = load_decoder(out)
