@@ -11,7 +11,7 @@ from replay_fixtures import run_dir  # noqa: F401  (session fixture)
 from typer.testing import CliRunner
 
 from eventvla.cli import app
-from eventvla.sim.benchmark import BenchmarkConfig, benchmark, tables
+from eventvla.sim.benchmark import BenchmarkConfig, benchmark, distractor_table, tables
 from eventvla.sim.trials import trial_path
 
 
@@ -183,3 +183,31 @@ def test_the_robustness_table_runs_the_methods_under_each_latency_model(run_dir,
     assert "| Ours (event) | spikes |" in md and "| Event, adaptive margin | fixed |" in md
     assert cells["fixed"]["event"]["dynamic_obstacle"]["worst_jump"] is not None
     assert all(c["dynamic_obstacle"]["nonfinite_trials"] == 0 for k in cells for c in cells[k].values())
+
+
+def test_distractor_table_reads_success_inferences_and_false_triggers_for_every_method():
+    def cell(full, detection=None, events=0.0):
+        return {"trials": 20, "full": {"success": full, "rate": full / 20}, "inferences": 9.0, "events": events,
+                "detection": detection}
+    det = {"perturbations": 0, "detected": 0, "missed": 0, "false_triggers": 6, "static_minutes": 4.0,
+           "false_triggers_per_static_minute": 1.5}
+    cells = {"event": {"static_obstacle": cell(18), "distractor_static_obstacle": cell(17, det, events=0.3)},
+             "gap5": {"distractor_static_obstacle": cell(12)}}
+    csv_text, md = distractor_table(cells, ["event", "gap5"])
+    rows = list(csv.reader(csv_text.splitlines()))
+    assert rows[0] == ["Method", "distractor_static_obstacle full (%)", "static_obstacle full (%)",
+                       "distractor_static_obstacle inferences / trial", "distractor_static_obstacle false triggers / min"]
+    assert rows[1] == ["Ours (event)", "85 [64-95]", "90 [70-97]", "9.0", "1.5"]
+    assert rows[2] == ["Fixed g=5", "60 [39-78]", "-", "9.0", "0.0"]  # no estimator: it never triggers
+    assert distractor_table({"event": {"static_obstacle": cell(18)}}, ["event"]) is None
+    assert md.splitlines()[2].startswith("| Ours (event) | 85 [64-95] |")
+
+
+def test_a_distractor_setting_runs_distractors_that_are_not_perturbations(run_dir, tmp_path):  # noqa: F811
+    results = benchmark(tiny(run_dir, tmp_path / "d", methods=["event", "gap5"],
+                             settings=["distractor_static_target"], time_limit_s=2.5))
+    rec = json.loads(trial_path(tmp_path / "d" / "trials", "event", "distractor_static_target", 0).read_text())
+    assert rec["distractors"] and rec["perturbations"] == [] and rec["condition"] == "static"
+    det = results["cells"]["event"]["distractor_static_target"]["detection"]
+    assert det["perturbations"] == 0 and det["false_triggers"] == rec["accounting"]["causes"].get("event", 0)
+    assert (tmp_path / "d" / "distractors.md").is_file()
