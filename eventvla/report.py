@@ -213,10 +213,14 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
     return rows
 
 
-def estimator_section(thresholds: dict | None) -> str:
+def estimator_section(thresholds: dict | None, decoder_metrics: dict | None = None,
+                      results: dict | None = None) -> str:
     """The learned decoder beside the training-free feature distance, per task: held-out AUROC and what
     the calibration's simulated runtime did (detections, median delay, false triggers per static minute);
-    the closed-loop diagnostics are the benchmarks' ``detection`` tables."""
+    the closed-loop diagnostics are the benchmarks' ``detection`` tables. With distractor demos and
+    settings, a row per task and estimator on the distractors too: the held-out AUROC of event against
+    distractor pairs (``decoder/metrics.json``) and the closed-loop false triggers per minute on the task's
+    distractor setting (``benchmark/results.json``)."""
     if not thresholds or not thresholds.get("featdist"):
         return ""
     rows = []
@@ -227,13 +231,35 @@ def estimator_section(thresholds: dict | None) -> str:
                  thresholds.get("trigger_simulation", {}).get(task, {})),
                 ("featdist", fd.get("auroc_event_vs_static"), fd.get("subset", "-"),
                  thresholds["featdist"].get("trigger_simulation", {}).get(task, {}))):
-            rows.append({"task": task, "estimator": name, "cameras": cams,
+            rows.append({"task": task, "estimator": name, "cameras": cams, "against": "static pairs",
                          "held-out AUROC": "-" if auroc is None else round(float(auroc), 3),
                          "detected": f"{sim.get('detected', '-')}/{sim.get('perturbations', '-')}",
                          "median delay (s)": sim.get("trigger_delay_s_median", "-"),
                          "false triggers / static min": sim.get("false_triggers_per_minute", "-")})
-    return ("## Estimators side by side (calibration's simulated runtime, held-out episodes)\n\n"
-            + _table(rows) + "\n")
+        rows += _distractor_rows(task, fd.get("subset", "all"), decoder_metrics or {}, results or {})
+    return ("## Estimators side by side (calibration's simulated runtime, held-out episodes; distractor rows: "
+            "held-out distractor pairs and the closed-loop benchmark)\n\n" + _table(rows) + "\n")
+
+
+def _distractor_rows(task: str, subset: str, metrics: dict, results: dict) -> list[dict]:
+    """The decoder's and the feature distance's rows on the distractors of ``task`` (none without any)."""
+    from eventvla.sim.methods import DISTRACTOR_SETTINGS, SETTINGS
+
+    per_task = metrics.get("per_task", {}).get(task, {})
+    fd_auroc = metrics.get("featdist", {}).get("event_vs_distractor", {}).get(task, {}).get(subset)
+    settings = [s for s in DISTRACTOR_SETTINGS if SETTINGS[s][0] == task and s in results.get("settings", [])]
+    if "auroc_event_vs_distractor" not in per_task and not settings:
+        return []
+    rows = []
+    for name, method, auroc, cams in (("decoder", "event", per_task.get("auroc_event_vs_distractor"), "all"),
+                                      ("featdist", "event_featdist", fd_auroc, subset)):
+        for setting in settings or ["-"]:
+            det = (results.get("cells", {}).get(method, {}).get(setting) or {}).get("detection") or {}
+            rate = det.get("false_triggers_per_static_minute")
+            rows.append({"task": task, "estimator": name, "cameras": cams, "against": f"distractors ({setting})",
+                         "held-out AUROC": "-" if auroc is None else round(float(auroc), 3), "detected": "-",
+                         "median delay (s)": "-", "false triggers / static min": "-" if rate is None else round(rate, 1)})
+    return rows
 
 
 def build_report(cfg: ReportConfig) -> Path:
@@ -286,7 +312,10 @@ def build_report(cfg: ReportConfig) -> Path:
                 for t, d in thresholds.get("tasks", {}).items()]
         parts.append(_table(rows))
     parts.append(_markdown_tables(run / "calibration") + _figures(run / "calibration", out.parent))
-    parts.append(estimator_section(thresholds if isinstance(thresholds, dict) else None))
+    results = _json(run / "benchmark" / "results.json")
+    parts.append(estimator_section(thresholds if isinstance(thresholds, dict) else None,
+                                   metrics if isinstance(metrics, dict) else None,
+                                   results if isinstance(results, dict) else None))
 
     parts.append("## Closed-loop benchmark (simulated time, the policy's chunks)\n\n")
     parts.append(_markdown_tables(run / "benchmark") + _figures(run / "benchmark", out.parent))

@@ -98,6 +98,18 @@ def test_estimator_section_puts_the_decoder_beside_the_feature_distance():
                                                               "trigger_delay_s_median": 0.3,
                                                               "false_triggers_per_minute": 4.0}}}}
     text = estimator_section(doc)
-    assert "| pick_place | decoder | all | 0.8 | 15/21 | 0.47 | 20.8 |" in text
-    assert "| pick_place | featdist | front | 0.912 | 18/21 | 0.3 | 4 |" in text
+    assert "| pick_place | decoder | all | static pairs | 0.8 | 15/21 | 0.47 | 20.8 |" in text
+    assert "| pick_place | featdist | front | static pairs | 0.912 | 18/21 | 0.3 | 4 |" in text
+    assert "distractors" not in text.split("\n\n", 1)[1]  # no distractor demos or settings: no distractor rows
     assert estimator_section({"tasks": {}}) == "" and estimator_section(None) == ""
+    # with distractors: the held-out event-vs-distractor AUROC and the closed-loop false triggers per minute
+    metrics = {"per_task": {"pick_place": {"auroc_event_vs_distractor": 0.95}},
+               "featdist": {"event_vs_distractor": {"pick_place": {"front": 0.61, "all": 0.6}}}}
+    results = {"settings": ["distractor_static_obstacle", "distractor_static_target"],
+               "cells": {"event": {"distractor_static_obstacle": {"detection": {"false_triggers_per_static_minute": 2.04}}},
+                         "event_featdist": {"distractor_static_obstacle": {
+                             "detection": {"false_triggers_per_static_minute": 9.5}}}}}
+    text = estimator_section(doc, metrics, results)
+    assert "| pick_place | decoder | all | distractors (distractor_static_obstacle) | 0.95 | - | - | 2 |" in text
+    assert "| pick_place | featdist | front | distractors (distractor_static_obstacle) | 0.61 | - | - | 9.5 |" in text
+    assert "distractor_static_target" not in text  # Task 2's distractor setting is not pick_place's
