@@ -37,6 +37,11 @@ class Targets:
         inference_setting: Setting on which ``method``'s inferences per trial are compared...
         inference_reference: ...with this schedule's...
         inference_ratio_max: ...as a ratio, at most this.
+        distractor_reference: On each distractor setting run (scene changes that need no reaction),
+            ``method``'s false triggers per minute are at most ``distractor_false_ratio_max`` times this
+            method's, and its full success is within noise (Wilson intervals overlap) of its own on the
+            distractor-free setting; a run without distractor settings has neither row.
+        distractor_false_ratio_max: See ``distractor_reference``.
     """
 
     stage_minutes_max: float = 60.0
@@ -56,6 +61,8 @@ class Targets:
     inference_setting: str = "static_obstacle"
     inference_reference: str = "gap45"
     inference_ratio_max: float = 1.5
+    distractor_reference: str = "event_featdist"
+    distractor_false_ratio_max: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -210,7 +217,27 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
         f"{targets.inference_reference}'s",
         None if ratio is None else f"{ratio:.2f}x ({ours['inferences']:.1f} vs {ref['inferences']:.1f})",
         ratio is not None and ratio <= targets.inference_ratio_max)
+    _distractor_targets(cells, targets, add, with_ci)
     return rows
+
+
+def _distractor_targets(cells: dict, targets: Targets, add, with_ci) -> None:
+    """The distractor settings' rows of :func:`check_targets` (none without a distractor setting run)."""
+    from eventvla.sim.methods import DISTRACTOR_SETTINGS
+
+    for setting, base in DISTRACTOR_SETTINGS.items():
+        if setting not in cells.get(targets.method, {}):
+            continue
+        rates = [((cells.get(m, {}).get(setting) or {}).get("detection") or {}).get("false_triggers_per_static_minute")
+                 for m in (targets.method, targets.distractor_reference)]
+        add(f"{targets.method} false triggers / min on {setting} <= {targets.distractor_false_ratio_max:g}x "
+            f"{targets.distractor_reference}'s",
+            None if None in rates else f"{rates[0]:.1f} vs {rates[1]:.1f}",
+            None not in rates and rates[0] <= targets.distractor_false_ratio_max * rates[1] + 1e-9)
+        ours, ref = (cells.get(targets.method, {}).get(s, {}).get("full", {}).get("ci95") for s in (setting, base))
+        add(f"{targets.method} full success on {setting} within noise of {base}",
+            None if not ours or not ref else f"{with_ci(targets.method, setting)} vs {with_ci(targets.method, base)}",
+            bool(ours and ref) and ours[0] <= ref[1] and ref[0] <= ours[1])
 
 
 def estimator_section(thresholds: dict | None, decoder_metrics: dict | None = None,

@@ -61,6 +61,25 @@ def test_targets_read_each_goal_from_the_run(tmp_path):
         "met": "no"}
 
 
+def test_distractor_targets_read_false_triggers_and_success_against_the_static_setting(tmp_path):
+    run = _run(tmp_path)
+    assert not any("distractor" in r["target"] for r in check_targets(run, Targets()))  # none run: no rows
+    results = json.loads((run / "benchmark" / "results.json").read_text())
+    cells = results["cells"]
+    cells["event"]["distractor_static_obstacle"] = {**_cell(0.3), "detection": {"false_triggers_per_static_minute": 2.0}}
+    cells["event_featdist"] = {"distractor_static_obstacle": {**_cell(0.5),
+                                                              "detection": {"false_triggers_per_static_minute": 5.0}}}
+    (run / "benchmark" / "results.json").write_text(json.dumps(results))
+    rows = {r["target"]: r for r in check_targets(run, Targets())}
+    assert rows["event false triggers / min on distractor_static_obstacle <= 0.5x event_featdist's"] == {
+        "target": "event false triggers / min on distractor_static_obstacle <= 0.5x event_featdist's",
+        "measured": "2.0 vs 5.0", "met": "yes"}
+    # 30 % [15-52] against the static obstacle's 70 % [48-85]: the intervals overlap, within noise
+    assert rows["event full success on distractor_static_obstacle within noise of static_obstacle"]["met"] == "yes"
+    rows = {r["target"]: r for r in check_targets(run, Targets(distractor_false_ratio_max=0.3))}
+    assert rows["event false triggers / min on distractor_static_obstacle <= 0.3x event_featdist's"]["met"] == "no"
+
+
 def test_targets_follow_the_config_and_say_no_data_without_artifacts(tmp_path):
     run = _run(tmp_path / "run", event_dynamic=0.55)
     rows = {r["target"]: r for r in check_targets(run, Targets(method_min={"dynamic_obstacle": 0.5}))}
