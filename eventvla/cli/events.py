@@ -35,7 +35,10 @@ def register(app: typer.Typer) -> None:
         One batched policy call per anchor with seeded flow noise gives the chunk and the anchor's vision
         features; all H - d prefix MSEs come from one cumulative sum; each frame's features are stored once
         and pairs are index rows (data/README.md section 3). Resumable: rerun with the same output to
-        finish an interrupted build. Ranks come from RANK/WORLD_SIZE (torchrun, Accelerate).
+        finish an interrupted build. Ranks come from RANK/WORLD_SIZE (torchrun, Accelerate). Label levers
+        (docs/events.md): noise_samples=K (Â_j the mean of K flow-noise draws), labels=annotated (from the
+        logs' perturbation markers; not the paper's), labels=expert (sim only: the scripted operator
+        answers each anchor's chunk request, the clean-label diagnostic).
         """
         from eventvla.events.build import BuildEventsConfig
 

@@ -43,7 +43,8 @@ def register(app: typer.Typer) -> None:
         Writes trials/<method>/<setting>/trial_<i>.json (stages, accounting, actions, smoothness),
         summary.json and, with video.enabled=true, videos/...mp4 (scene camera + event-score strip).
         Keys: method=sync|dynamicvla|rtc|gap0|gap5|gap25|gap45|event|event_oracle,
-        setting=static_obstacle|dynamic_obstacle|moving_target|moving_target_static,
+        setting=static_obstacle|dynamic_obstacle|moving_target|moving_target_static|distractor_static_obstacle|
+        distractor_static_target (the static settings with distractors: scene changes that need no reaction),
         chunk_source=policy|expert (expert: the scripted teleoperator plans every chunk from the scene
         at the request, isolating the scheduler from the policy), trials=N seed=S time_limit_s=12
         delay_steps=D latency.kind=fixed|jitter|spikes|trace. A rerun skips finished trials. Exit code 5

@@ -25,7 +25,9 @@ def register(app: typer.Typer) -> None:
 
         Files go to <output_dir>/<task>/<condition>/ep<seed:06d>.mcap|.bag; a rerun skips complete
         files. Keys: task=pick_place|moving_target|all, condition=static|dynamic|all,
-        episodes.static=N episodes.dynamic=N, seed=S, format=mcap|bag|both, image_size=128, workers=2;
+        episodes.static=N episodes.dynamic=N (episodes.distractor_static=N episodes.distractor_dynamic=N:
+        more with distractors, scene changes that need no reaction), seed=S, format=mcap|bag|both,
+        image_size=128, workers=2;
         presets: sim_preset=base_corpus | tiny. Example:
         eventvla sim record task=pick_place condition=dynamic episodes.dynamic=4 format=both
         """
