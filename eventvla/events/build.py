@@ -247,6 +247,19 @@ def _literal_chunks(policy, frames, actions, episode: int, cfg: BuildEventsConfi
                          lit.score.reshape(len(anchors), num_k))
 
 
+def validate(cfg: BuildEventsConfig) -> None:
+    """Raises BuildEventsError naming the config key whose value is out of range."""
+    if cfg.short_episodes not in ("skip", "error"):
+        raise BuildEventsError(f"short_episodes={cfg.short_episodes!r}: expected 'skip' or 'error'")
+    if cfg.pool < 1 or cfg.batch_size < 1 or cfg.episodes_per_group < 1:
+        raise BuildEventsError("pool, batch_size and episodes_per_group must be >= 1")
+    if not cfg.noise_scale >= 0:
+        raise BuildEventsError(f"noise_scale={cfg.noise_scale}: expected >= 0")
+    if cfg.labels not in LABELS or cfg.noise_samples < 1 or (cfg.literal and cfg.labels != "algorithm1"):
+        raise BuildEventsError(f"labels={cfg.labels!r} (one of {LABELS}; literal=true labels algorithm1 only), "
+                               f"noise_samples={cfg.noise_samples} (>= 1)")
+
+
 def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None = None) -> dict[str, Any]:
     """Runs this rank's share of the build; the last rank to finish writes the manifest.
 
@@ -268,15 +281,7 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     rank, world = dist_env(cfg)
     if cfg.aggregate:
         return _aggregate_only(out)
-    if cfg.short_episodes not in ("skip", "error"):
-        raise BuildEventsError(f"short_episodes={cfg.short_episodes!r}: expected 'skip' or 'error'")
-    if cfg.pool < 1 or cfg.batch_size < 1 or cfg.episodes_per_group < 1:
-        raise BuildEventsError("pool, batch_size and episodes_per_group must be >= 1")
-    if not cfg.noise_scale >= 0:
-        raise BuildEventsError(f"noise_scale={cfg.noise_scale}: expected >= 0")
-    if cfg.labels not in LABELS or cfg.noise_samples < 1 or (cfg.literal and cfg.labels != "algorithm1"):
-        raise BuildEventsError(f"labels={cfg.labels!r} (one of {LABELS}; literal=true labels algorithm1 only), "
-                               f"noise_samples={cfg.noise_samples} (>= 1)")
+    validate(cfg)
     root, ckpt = Path(cfg.dataset_dir), Path(cfg.checkpoint)
     info_path = root / "meta" / "info.json"
     if not info_path.is_file():
