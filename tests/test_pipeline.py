@@ -32,6 +32,11 @@ def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_pat
     results = json.loads((run / "benchmark" / "results.json").read_text())
     assert set(results["cells"]) == {"sync", "gap5", "event", "event_featdist"} and results["chunk_source"] == "policy"
     assert results["cells"]["event_featdist"]["dynamic_obstacle"]["detection"] is not None
+    # distractors through the whole chain: recorded and imported as distractors, a benchmark setting of their own
+    sidecar = [json.loads(line) for line in (run / "dataset/meta/eventvla_episodes.jsonl").read_text().splitlines()]
+    assert sum(bool(e.get("distractor_frames")) for e in sidecar) == 2  # one static distractor demo per task
+    assert results["cells"]["event"]["distractor_static_obstacle"]["detection"]["perturbations"] == 0
+    assert "| Ours (event) |" in (run / "benchmark" / "distractors.md").read_text()
     # the robustness table of the preset: the event scheduler with and without the adaptive margin, spikes
     robust = results["robustness"]["cells"]["spikes"]
     assert set(robust) == {"event", "event_adaptive"} and robust["event"]["dynamic_obstacle"]["nonfinite_trials"] == 0
