@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # A label lever as a budget point on a finished embedded run: the event stages again with the lever's
-# overrides (build-events, train-decoder, calibrate, export), then the benchmark's estimator rows
-# (event, event_featdist; policy chunks) on the settings where they differ, all under
-# <run>/levers/<name>/ with the policy, dataset and base of <run>. Each stage is skipped when its
+# overrides (build-events, unless the lever has none for it, train-decoder, calibrate, export), then the
+# benchmark's estimator rows (event, event_featdist; policy chunks), all under <run>/levers/<name>/ with
+# the policy and dataset of <run>. Each stage is skipped when its
 # output is complete (pipelines/lib.sh), so a rerun finishes what is missing.
 #
 # Usage: pipelines/lever.sh RUN NAME [build-events overrides...] [-- train-decoder overrides...]
@@ -15,7 +15,7 @@
 # LEVER_SETTINGS (default: every setting) size the benchmark.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-[[ $# -ge 2 ]] || { sed -n 2,16p "$0" >&2; exit 2; }
+[[ $# -ge 2 ]] || { sed -n 2,15p "$0" >&2; exit 2; }
 SOURCE_RUN=$1 NAME=$2
 shift 2
 EVENTS_LEVER=() DECODER_LEVER=()
@@ -35,12 +35,17 @@ BENCH=("${BENCHMARK[@]}" "methods=[event,event_featdist]" "robustness.latencies=
 [[ -n ${LEVER_TRIALS:-} ]] && BENCH+=("trials=$LEVER_TRIALS")
 [[ -n ${LEVER_SETTINGS:-} ]] && BENCH+=("settings=$LEVER_SETTINGS")
 
-stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" "${EVENTS_LEVER[@]}" \
-  dataset_dir="$SOURCE_RUN/dataset" checkpoint="$POLICY" output_dir="$RUN/events"
+EVENTS_DIR=$RUN/events
+if [[ ${#EVENTS_LEVER[@]} -eq 0 ]]; then
+  EVENTS_DIR=$SOURCE_RUN/events  # a decoder-only lever: the run's own event pairs
+else
+  stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" "${EVENTS_LEVER[@]}" \
+    dataset_dir="$SOURCE_RUN/dataset" checkpoint="$POLICY" output_dir="$RUN/events"
+fi
 stage train-decoder "$RUN/decoder/_SUCCESS" $EV train-decoder "${DECODER[@]}" "${DECODER_LEVER[@]}" \
-  events_dir="$RUN/events" output_dir="$RUN/decoder"
+  events_dir="$EVENTS_DIR" output_dir="$RUN/decoder"
 stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate "${CALIBRATE[@]}" decoder_dir="$RUN/decoder" \
-  events_dir="$RUN/events" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
+  events_dir="$EVENTS_DIR" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
 stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$POLICY" decoder_dir="$RUN/decoder" \
   thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
 stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCH[@]}" bundle_dir="$RUN/bundle" \
