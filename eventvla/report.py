@@ -37,6 +37,11 @@ class Targets:
         inference_setting: Setting on which ``method``'s inferences per trial are compared...
         inference_reference: ...with this schedule's...
         inference_ratio_max: ...as a ratio, at most this.
+        distractor_reference: On each distractor setting run (scene changes that need no reaction),
+            ``method``'s false triggers per minute are at most ``distractor_false_ratio_max`` times this
+            method's, and its full success is within noise (Wilson intervals overlap) of its own on the
+            distractor-free setting; a run without distractor settings has neither row.
+        distractor_false_ratio_max: See ``distractor_reference``.
     """
 
     stage_minutes_max: float = 60.0
@@ -56,6 +61,8 @@ class Targets:
     inference_setting: str = "static_obstacle"
     inference_reference: str = "gap45"
     inference_ratio_max: float = 1.5
+    distractor_reference: str = "event_featdist"
+    distractor_false_ratio_max: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -210,13 +217,37 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
         f"{targets.inference_reference}'s",
         None if ratio is None else f"{ratio:.2f}x ({ours['inferences']:.1f} vs {ref['inferences']:.1f})",
         ratio is not None and ratio <= targets.inference_ratio_max)
+    _distractor_targets(cells, targets, add, with_ci)
     return rows
 
 
-def estimator_section(thresholds: dict | None) -> str:
+def _distractor_targets(cells: dict, targets: Targets, add, with_ci) -> None:
+    """The distractor settings' rows of :func:`check_targets` (none without a distractor setting run)."""
+    from eventvla.sim.methods import DISTRACTOR_SETTINGS
+
+    for setting, base in DISTRACTOR_SETTINGS.items():
+        if setting not in cells.get(targets.method, {}):
+            continue
+        rates = [((cells.get(m, {}).get(setting) or {}).get("detection") or {}).get("false_triggers_per_static_minute")
+                 for m in (targets.method, targets.distractor_reference)]
+        add(f"{targets.method} false triggers / min on {setting} <= {targets.distractor_false_ratio_max:g}x "
+            f"{targets.distractor_reference}'s",
+            None if None in rates else f"{rates[0]:.1f} vs {rates[1]:.1f}",
+            None not in rates and rates[0] <= targets.distractor_false_ratio_max * rates[1] + 1e-9)
+        ours, ref = (cells.get(targets.method, {}).get(s, {}).get("full", {}).get("ci95") for s in (setting, base))
+        add(f"{targets.method} full success on {setting} within noise of {base}",
+            None if not ours or not ref else f"{with_ci(targets.method, setting)} vs {with_ci(targets.method, base)}",
+            bool(ours and ref) and ours[0] <= ref[1] and ref[0] <= ours[1])
+
+
+def estimator_section(thresholds: dict | None, decoder_metrics: dict | None = None,
+                      results: dict | None = None) -> str:
     """The learned decoder beside the training-free feature distance, per task: held-out AUROC and what
     the calibration's simulated runtime did (detections, median delay, false triggers per static minute);
-    the closed-loop diagnostics are the benchmarks' ``detection`` tables."""
+    the closed-loop diagnostics are the benchmarks' ``detection`` tables. With distractor demos and
+    settings, a row per task and estimator on the distractors too: the held-out AUROC of event against
+    distractor pairs (``decoder/metrics.json``) and the closed-loop false triggers per minute on the task's
+    distractor setting (``benchmark/results.json``)."""
     if not thresholds or not thresholds.get("featdist"):
         return ""
     rows = []
@@ -227,13 +258,35 @@ def estimator_section(thresholds: dict | None) -> str:
                  thresholds.get("trigger_simulation", {}).get(task, {})),
                 ("featdist", fd.get("auroc_event_vs_static"), fd.get("subset", "-"),
                  thresholds["featdist"].get("trigger_simulation", {}).get(task, {}))):
-            rows.append({"task": task, "estimator": name, "cameras": cams,
+            rows.append({"task": task, "estimator": name, "cameras": cams, "against": "static pairs",
                          "held-out AUROC": "-" if auroc is None else round(float(auroc), 3),
                          "detected": f"{sim.get('detected', '-')}/{sim.get('perturbations', '-')}",
                          "median delay (s)": sim.get("trigger_delay_s_median", "-"),
                          "false triggers / static min": sim.get("false_triggers_per_minute", "-")})
-    return ("## Estimators side by side (calibration's simulated runtime, held-out episodes)\n\n"
-            + _table(rows) + "\n")
+        rows += _distractor_rows(task, fd.get("subset", "all"), decoder_metrics or {}, results or {})
+    return ("## Estimators side by side (calibration's simulated runtime, held-out episodes; distractor rows: "
+            "held-out distractor pairs and the closed-loop benchmark)\n\n" + _table(rows) + "\n")
+
+
+def _distractor_rows(task: str, subset: str, metrics: dict, results: dict) -> list[dict]:
+    """The decoder's and the feature distance's rows on the distractors of ``task`` (none without any)."""
+    from eventvla.sim.methods import DISTRACTOR_SETTINGS, SETTINGS
+
+    per_task = metrics.get("per_task", {}).get(task, {})
+    fd_auroc = metrics.get("featdist", {}).get("event_vs_distractor", {}).get(task, {}).get(subset)
+    settings = [s for s in DISTRACTOR_SETTINGS if SETTINGS[s][0] == task and s in results.get("settings", [])]
+    if "auroc_event_vs_distractor" not in per_task and not settings:
+        return []
+    rows = []
+    for name, method, auroc, cams in (("decoder", "event", per_task.get("auroc_event_vs_distractor"), "all"),
+                                      ("featdist", "event_featdist", fd_auroc, subset)):
+        for setting in settings or ["-"]:
+            det = (results.get("cells", {}).get(method, {}).get(setting) or {}).get("detection") or {}
+            rate = det.get("false_triggers_per_static_minute")
+            rows.append({"task": task, "estimator": name, "cameras": cams, "against": f"distractors ({setting})",
+                         "held-out AUROC": "-" if auroc is None else round(float(auroc), 3), "detected": "-",
+                         "median delay (s)": "-", "false triggers / static min": "-" if rate is None else round(rate, 1)})
+    return rows
 
 
 def build_report(cfg: ReportConfig) -> Path:
@@ -286,7 +339,10 @@ def build_report(cfg: ReportConfig) -> Path:
                 for t, d in thresholds.get("tasks", {}).items()]
         parts.append(_table(rows))
     parts.append(_markdown_tables(run / "calibration") + _figures(run / "calibration", out.parent))
-    parts.append(estimator_section(thresholds if isinstance(thresholds, dict) else None))
+    results = _json(run / "benchmark" / "results.json")
+    parts.append(estimator_section(thresholds if isinstance(thresholds, dict) else None,
+                                   metrics if isinstance(metrics, dict) else None,
+                                   results if isinstance(results, dict) else None))
 
     parts.append("## Closed-loop benchmark (simulated time, the policy's chunks)\n\n")
     parts.append(_markdown_tables(run / "benchmark") + _figures(run / "benchmark", out.parent))
