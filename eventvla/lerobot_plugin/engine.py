@@ -77,6 +77,10 @@ class EventInferenceConfig(SyncInferenceConfig):
             ``sim``: inference runs inside the tick and its chunk joins exactly d ticks later
             (reproducible episodes in the sim world).
         seed: Flow-noise seed (per chunk: seed and chunk index).
+        threads: torch CPU threads of the process (``eventvla replay``'s ``threads``, 1 there); 0 leaves
+            torch's default (one per core). torch's kernels round by their thread count (the bilinear
+            resize of 64 px frames up to an 84 px policy differs in the last bit between 1 and 2
+            threads), so only the replay's count gives the replay's run to the last bit.
         accounting_path: Where ``stop`` writes the accounting JSON ("" = nowhere).
         delay_steps, gap_steps: Override the bundle's d and g (None: recorded values).
     """
@@ -88,6 +92,7 @@ class EventInferenceConfig(SyncInferenceConfig):
     trigger: str = "decoder"
     clock: str = "wall"
     seed: int = 0
+    threads: int = 0
     accounting_path: str = ""
     delay_steps: int | None = None
     gap_steps: int | None = None
@@ -100,6 +105,8 @@ class EventInferenceConfig(SyncInferenceConfig):
             raise InputError(f"--inference.trigger={self.trigger!r}: expected one of {list(TRIGGERS)}")
         if self.clock not in ("wall", "sim"):
             raise InputError(f"--inference.clock={self.clock!r}: expected 'wall' or 'sim'")
+        if self.threads < 0:
+            raise InputError(f"--inference.threads={self.threads}: expected >= 0 (0: torch's default)")
         # Another strategy would run the placeholder sync engine lerobot builds for this config, i.e.
         # plain per-tick inference, silently. Read from the command line, as lerobot reads --policy.path.
         strategy = parser.get_type_arg("strategy")
@@ -134,6 +141,8 @@ class EventInferenceEngine(InferenceEngine):
                  hold: Callable[[], None] | None = None):
         super().__init__(task=task)
         self.config = config
+        if config.threads > 0:  # before the first forward: the replay's float order (Replayer's threads)
+            torch.set_num_threads(config.threads)
         self._hold = hold
         checkpoint = policy.config.pretrained_path
         self.handle = handle_for_lerobot_policy(policy, checkpoint)

@@ -1,5 +1,6 @@
 """Fixtures of the runtime tests: a run folder with a tiny random-init policy (via the adapter), a
-random-init decoder, thresholds.json, and the bundle exported from them (built once per session)."""
+random-init decoder, thresholds.json, and the bundle exported from them (built once per session;
+another with an 84 px policy for the rollout-replay equality)."""
 
 import numpy as np
 import pytest
@@ -34,10 +35,11 @@ def _stats():
     return {"observation.state": absolute, "action": rel, ABS_ACTION_STATS: absolute}
 
 
-@pytest.fixture(scope="session")
-def run_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("run")
-    policy = build_policy(PolicyConfig(variant="tiny", device="cpu", num_inference_steps=2), FEATURES, _stats(), seed=0)
+def build_run(root, image_size=56):
+    """The run folder under ``root``: the tiny policy resizing the 64 px cameras to ``image_size``, its
+    random-init decoder, thresholds.json and the bundle."""
+    pcfg = PolicyConfig(variant="tiny", device="cpu", num_inference_steps=2, image_size=image_size)
+    policy = build_policy(pcfg, FEATURES, _stats(), seed=0)
     save_policy(policy, root / "finetune" / "final")
     n, t, w = policy.feature_shape
     torch.manual_seed(1)
@@ -48,3 +50,15 @@ def run_dir(tmp_path_factory):
                                decoder_dir=str(root / "decoder"), thresholds=str(root / "thresholds.json"),
                                output_dir=str(root / "bundle")))
     return root
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory):
+    return build_run(tmp_path_factory.mktemp("run"))
+
+
+@pytest.fixture(scope="session")
+def upsampling_run_dir(tmp_path_factory):
+    """The run folder with an 84 px policy (the default preset's ``policy.image_size``): its bilinear
+    resize up from the 64 px frames rounds differently on 1 and 2 torch threads (56 px does not)."""
+    return build_run(tmp_path_factory.mktemp("run84"), image_size=84)

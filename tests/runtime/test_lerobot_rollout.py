@@ -46,12 +46,13 @@ def _rollout_command() -> list[str]:
 
 
 def rollout(out: Path, policy: Path, engine_args: list[str], seed: int = 0, time_limit_s: float = 2.0,
-            condition: str = "dynamic", timeout: float = 300, image_args: tuple[str, ...] = ("--robot.world.image_size=64",)) -> dict:
+            condition: str = "dynamic", timeout: float = 300, image_args: tuple[str, ...] = ("--robot.world.image_size=64",),
+            task: str = "pick_place") -> dict:
     args = [*_rollout_command(), "--strategy.type=eventvla", f"--strategy.output_dir={out}",
-            f"--policy.path={policy}", "--device=cpu", "--robot.type=eventvla_sim", "--robot.world.task=pick_place",
+            f"--policy.path={policy}", "--device=cpu", "--robot.type=eventvla_sim", f"--robot.world.task={task}",
             f"--robot.world.condition={condition}", f"--robot.world.seed={seed}", *image_args,
             f"--robot.world.time_limit_s={time_limit_s}",
-            f"--task={INSTRUCTION}", "--fps=30", "--play_sounds=false", "--status_interval_s=0", *engine_args]
+            f"--task={INSTRUCTIONS[task]}", "--fps=30", "--play_sounds=false", "--status_interval_s=0", *engine_args]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "OMP_NUM_THREADS": "2",
            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     res = subprocess.run(args, capture_output=True, text=True, env=env, timeout=timeout)
@@ -59,9 +60,9 @@ def rollout(out: Path, policy: Path, engine_args: list[str], seed: int = 0, time
     return json.loads((out / "rollout.json").read_text())
 
 
-def event_args(run_dir: Path, clock: str = "sim") -> list[str]:
+def event_args(run_dir: Path, clock: str = "sim", task: str = "pick_place") -> list[str]:
     return ["--inference.type=event", f"--inference.bundle={run_dir / 'bundle'}",
-            "--inference.bundle_task=pick_place", f"--inference.clock={clock}",
+            f"--inference.bundle_task={task}", f"--inference.clock={clock}",
             f"--inference.accounting_path={run_dir / 'rollout_event_accounting.json'}"]
 
 
@@ -82,6 +83,8 @@ def test_event_config_refuses_another_strategy_and_a_missing_bundle(monkeypatch)
     assert EventInferenceConfig(bundle="runs/x/bundle", trigger="featdist").trigger == "featdist"
     with pytest.raises(InputError, match="--inference.trigger='psychic'"):
         EventInferenceConfig(bundle="runs/x/bundle", trigger="psychic")
+    with pytest.raises(InputError, match="--inference.threads=-1"):
+        EventInferenceConfig(bundle="runs/x/bundle", threads=-1)
 
 
 def test_exported_policy_names_its_type_and_sizes(lerobot_policy):
@@ -205,27 +208,45 @@ def test_the_event_engine_holds_after_the_runtime_stops_safely(run_dir, lerobot_
     assert written["summary"]["ticks"] < 40  # the runtime ticked until it stopped, then the engine held alone
 
 
-@pytest.mark.slow  # two lerobot-rollout episodes (40 s): make test-slow
-def test_the_rollout_and_the_replay_give_the_same_run(run_dir, lerobot_policy, tmp_path):
-    """Two seeds, one bundle and policy through ``lerobot-rollout --inference.clock=sim`` (the robot
-    rendering at 128 px and delivering the images as recorded at 64 px, the engine seeded like the trial)
-    and through ``eventvla replay``'s runner: the same chunk starts and causes, the same commands."""
-    import numpy as np
+#: Five seeds a setting (dynamic 1007 and static 1013 parted ways on the default run before the threads flag).
+SAME_RUN_SEEDS = {"static_obstacle": range(1009, 1014), "dynamic_obstacle": range(1003, 1008),
+                  "moving_target": range(1000, 1005), "moving_target_static": range(1000, 1005)}
 
+
+@pytest.fixture(scope="module")
+def upsampling_policy(upsampling_run_dir):
+    return export_lerobot_checkpoint(upsampling_run_dir / "finetune" / "final", upsampling_run_dir / "lerobot_policy")
+
+
+@pytest.mark.slow  # five full-length lerobot-rollout episodes a setting (about 3 min): make test-slow
+@pytest.mark.parametrize("setting", list(SAME_RUN_SEEDS))
+def test_the_rollout_and_the_replay_give_the_same_run(upsampling_run_dir, upsampling_policy, tmp_path, setting):
+    """Five seeds of a setting, one bundle and policy through ``lerobot-rollout`` with the README's flags
+    (the robot rendering at 128 px and delivering the images as recorded at 64 px, the engine seeded
+    like the trial, simulated time, one torch thread) and through ``eventvla replay``'s runner, over the
+    full 12 s episode: the same chunk starts and causes, scores and commands to the last recorded digit.
+    The policy resizes to 84 px, where torch's thread count changes the last bits (the rollout process
+    runs 2 OpenMP threads: ``--inference.threads=1`` must make it the replay's one)."""
+    from eventvla.io import rounded
     from eventvla.sim.closed_loop import Replayer
+    from eventvla.sim.methods import SETTINGS
 
-    replayer = Replayer(run_dir / "bundle", run_dir / "finetune" / "final", render_size=128)
-    for seed, condition, setting in ((1002, "static", "static_obstacle"), (1003, "dynamic", "dynamic_obstacle")):
-        record = rollout(tmp_path / f"same_{seed}", lerobot_policy, [*event_args(run_dir), f"--inference.seed={seed}"],
-                         seed=seed, time_limit_s=3.0, condition=condition,
+    task, condition = SETTINGS[setting]
+    replayer = Replayer(upsampling_run_dir / "bundle", upsampling_run_dir / "finetune" / "final", render_size=128)
+    for seed in SAME_RUN_SEEDS[setting]:
+        record = rollout(tmp_path / f"same_{seed}", upsampling_policy,
+                         [*event_args(upsampling_run_dir, task=task), f"--inference.seed={seed}", "--inference.threads=1"],
+                         seed=seed, time_limit_s=12.0, condition=condition, task=task, timeout=600,
                          image_args=("--robot.world.image_size=128", "--robot.image_size=64"))
-        trial = replayer.run_trials("event", setting, [0], seed=seed, time_limit_s=3.0)[0]
+        trial = replayer.run_trial("event", setting, 0, seed=seed, time_limit_s=12.0)
         chunks = record["accounting"]["chunks"]
         assert len(chunks) >= 2 and [(c["start_tick"], c["cause"]) for c in chunks] == \
-            [(c["start_tick"], c["cause"]) for c in trial["chunks"]]
-        ours, theirs = np.asarray(record["outcome"]["actions"]), np.asarray(trial["actions"])
-        assert ours.shape == theirs.shape == (90, 4)
-        np.testing.assert_allclose(ours, theirs, atol=1e-5)
+            [(c["start_tick"], c["cause"]) for c in trial["chunks"]], seed
+        assert len(record["outcome"]["actions"]) == len(trial["actions"]) == trial["steps"] > 90
+        # the record's rounding on both sides: equal floats give equal digits (a last-bit difference
+        # flips the 6th digit of some of the 4 x 360 commands)
+        assert rounded(record["outcome"]["actions"]) == trial["actions"], seed
+        assert rounded([t["score"] for t in record["accounting"]["ticks"]]) == trial["ticks"]["score"], seed
         assert record["outcome"]["stages"] == trial["stages"]
         assert [(p["kind"], round(p["t"], 4)) for p in record["outcome"]["perturbations"]] == \
             [(p["kind"], round(p["t"], 4)) for p in trial["perturbations"]]
