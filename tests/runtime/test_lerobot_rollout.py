@@ -218,7 +218,7 @@ def upsampling_policy(upsampling_run_dir):
     return export_lerobot_checkpoint(upsampling_run_dir / "finetune" / "final", upsampling_run_dir / "lerobot_policy")
 
 
-@pytest.mark.slow  # five full-length lerobot-rollout episodes a setting (about 3 min): make test-slow
+@pytest.mark.slow  # five full-length lerobot-rollout episodes a setting (3.5-4 min on 2 cores): make test-slow
 @pytest.mark.parametrize("setting", list(SAME_RUN_SEEDS))
 def test_the_rollout_and_the_replay_give_the_same_run(upsampling_run_dir, upsampling_policy, tmp_path, setting):
     """Five seeds of a setting, one bundle and policy through ``lerobot-rollout`` with the README's flags
