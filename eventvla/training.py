@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from eventvla.errors import InputError
+from eventvla.errors import EXIT_USAGE, InputError
 
 STATE_TENSORS = "training_state.safetensors"
 STATE_JSON = "training_state.json"
@@ -140,18 +140,24 @@ def ensure_same_run(out_dir: Path | str, config: dict[str, Any], ignore: Iterabl
         error: ``out_dir`` holds a run made with another config.
     """
     out = Path(out_dir)
-    current = _comparable(config, ignore)
-    saved = out / RUN_CONFIG
-    if saved.is_file():
-        before = json.loads(saved.read_text())
-        changed = sorted(k for k in set(before) | set(current) if before.get(k) != current.get(k))
-        if changed:
-            detail = ", ".join(f"{k}: {before.get(k)!r} -> {current.get(k)!r}" for k in changed[:5])
-            raise error(f"{out}: holds a run made with another config ({saved}; {detail}); use a new output_dir "
-                        "or overwrite=true / delete it to start over")
-        return
-    if record:
-        record_run(out, config, ignore)
+    changes = config_changes(out, config, ignore)
+    if changes is None:
+        if record:
+            record_run(out, config, ignore)
+    elif changes:
+        raise error(f"{out}: holds a run made with another config ({out / RUN_CONFIG}; {changes}); use a new "
+                    "output_dir, or overwrite=true to start over", exit_code=EXIT_USAGE)
+
+
+def config_changes(out_dir: Path | str, config: dict[str, Any], ignore: Iterable[str] = ()) -> str | None:
+    """How ``config`` differs from the run recorded in ``<out_dir>/run_config.json``: ``""`` when it is the
+    same run, the changed keys (``key: before -> now``, at most five) when not, None when none is recorded."""
+    saved = Path(out_dir) / RUN_CONFIG
+    if not saved.is_file():
+        return None
+    before, current = json.loads(saved.read_text()), _comparable(config, ignore)
+    changed = sorted(k for k in set(before) | set(current) if before.get(k) != current.get(k))
+    return ", ".join(f"{k}: {before.get(k)!r} -> {current.get(k)!r}" for k in changed[:5])
 
 
 def record_run(out_dir: Path | str, config: dict[str, Any], ignore: Iterable[str] = ()) -> None:

@@ -33,7 +33,19 @@ def register(app: typer.Typer) -> None:
     register_schema("benchmark", "eventvla.sim.benchmark:BenchmarkConfig", argv=("benchmark",))
     register_schema("replay_log", "eventvla.events.openloop:ReplayLogConfig", argv=("replay-log",))
 
+    from eventvla.sim.methods import (  # the one list of methods and settings (help text included)
+        METHODS,
+        SETTINGS,
+    )
+
+    names = {"methods": "|".join(METHODS), "settings": "|".join(SETTINGS)}
+
+    def with_names(fn):
+        fn.__doc__ = fn.__doc__.format(**names)
+        return fn
+
     @app.command("replay")
+    @with_names
     def replay(bundle: Bundle = None, policy: Policy = None, output: Output = None,
                print_config: PrintConfig = False, overrides: Overrides = None) -> None:
         """Closed-loop replay: N seeded trials of one method in one setting, in simulated time.
@@ -42,10 +54,9 @@ def register(app: typer.Typer) -> None:
         the bundle's estimator at its rate, the world's perturbation protocol reacts to the robot.
         Writes trials/<method>/<setting>/trial_<i>.json (stages, accounting, actions, smoothness),
         summary.json and, with video.enabled=true, videos/...mp4 (scene camera + event-score strip).
-        Keys: method=sync|dynamicvla|rtc|gap0|gap5|gap25|gap45|event|event_oracle,
-        setting=static_obstacle|dynamic_obstacle|moving_target|moving_target_static|distractor_static_obstacle|
-        distractor_static_target (the static settings with distractors: scene changes that need no reaction),
-        chunk_source=policy|expert (expert: the scripted teleoperator plans every chunk from the scene
+        Keys: method={methods},
+        setting={settings} (the distractor_* settings: the static ones with scene changes that need no
+        reaction), chunk_source=policy|expert (expert: the scripted teleoperator plans every chunk from the scene
         at the request, isolating the scheduler from the policy), trials=N seed=S time_limit_s=12
         delay_steps=D latency.kind=fixed|jitter|spikes|trace. A rerun skips finished trials. Exit code 5
         when a trial's runtime stopped safely (repeated inference failures); its record is written.

@@ -21,7 +21,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from eventvla.errors import InputError
+from eventvla.errors import EXIT_USAGE, InputError
 from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.auxiliary import AuxSettings
@@ -136,6 +136,9 @@ class TrainConfig:
         aux: Privileged auxiliary supervision (off by default): regress ``aux.feature`` (the sim's
             scene state) from the vision tokens through a head outside the policy; off, with a
             message, when the dataset has no such feature (:mod:`eventvla.policy.auxiliary`).
+        overwrite: Start over in an ``output_dir`` that holds a run (finished or not, of this config or
+            another); without it a finished run of this config is done (nothing rewritten) and one of
+            another config is refused (exit 2).
         rehearsal: Off the paper's protocol, off by default: base-corpus frames mixed into every batch
             (:class:`RehearsalSettings`).
         wandb: Training curves (loss, learning rate, gradient norm) to Weights & Biases, off by default
@@ -166,6 +169,7 @@ class TrainConfig:
     gradient_checkpointing: bool = False
     aux: AuxSettings = field(default_factory=AuxSettings)
     adapters: str = "shared"
+    overwrite: bool = False
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     optim: OptimSettings = field(default_factory=OptimSettings)
     lora: LoraSettings = field(default_factory=LoraSettings)
@@ -185,10 +189,11 @@ def finetune(cfg: TrainConfig) -> Path:
     """
     import dataclasses
 
-    from eventvla.config import save_resolved
+    from eventvla.config import save_resolved, to_dict
     from eventvla.episodes import read_episode_infos
     from eventvla.io import is_done, mark_done
     from eventvla.policy import adapter
+    from eventvla.training import record_run
 
     if cfg.adapters not in ADAPTERS:
         raise TrainError(f"adapters={cfg.adapters!r}, expected one of {ADAPTERS}")
@@ -199,8 +204,9 @@ def finetune(cfg: TrainConfig) -> Path:
                          f"lora.enabled=true and normalization auto|base (got lora.enabled={cfg.lora.enabled}, "
                          f"normalization={cfg.normalization})")
     out = Path(cfg.output_dir)
-    if is_done(out):
-        raise TrainError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
+    finished = _answer_finished(cfg, out)
+    if finished is not None:
+        return finished
     try:
         tasks = sorted({e.task for e in read_episode_infos(cfg.dataset_dir)})
     except FileNotFoundError as err:
@@ -208,7 +214,8 @@ def finetune(cfg: TrainConfig) -> Path:
     finals = {}
     for task in tasks:
         only = {**cfg.episodes_by_task, **{other: "none" for other in tasks if other != task}}
-        sub = dataclasses.replace(cfg, adapters="shared", output_dir=str(out / "tasks" / task), episodes_by_task=only)
+        sub = dataclasses.replace(cfg, adapters="shared", output_dir=str(out / "tasks" / task), episodes_by_task=only,
+                                  overwrite=False)
         sub_out = Path(sub.output_dir)
         result = sub_out / "final" if is_done(sub_out) else train(sub)
         if not is_done(sub_out):
@@ -219,6 +226,7 @@ def finetune(cfg: TrainConfig) -> Path:
     except adapter.PolicyCheckpointError as err:
         raise TrainError(str(err)) from err
     save_resolved(cfg, out)
+    record_run(out, to_dict(cfg), RESUMABLE_FIELDS)  # what a rerun's finished-output answer compares with
     mark_done(out, {"final": "final", "adapters": list(finals), "steps": cfg.steps, "seed": cfg.seed})
     return final
 
@@ -236,7 +244,7 @@ def train(cfg: TrainConfig) -> Path:
 
     from eventvla.config import save_resolved, to_dict
     from eventvla.episodes import read_episode_infos
-    from eventvla.io import atomic_dir, is_done, mark_done
+    from eventvla.io import atomic_dir, mark_done
     from eventvla.policy import adapter
     from eventvla.policy.augment import ImageAugment
     from eventvla.policy.auxiliary import build_auxiliary
@@ -251,8 +259,9 @@ def train(cfg: TrainConfig) -> Path:
     from eventvla.tracking import Tracker, start_tracking
 
     out = Path(cfg.output_dir)
-    if is_done(out):
-        raise TrainError(f"{out}: already complete (_SUCCESS); choose another output_dir or delete it")
+    finished = _answer_finished(cfg, out)
+    if finished is not None:
+        return finished
     if not cfg.resume:
         (out / RUN_CONFIG).unlink(missing_ok=True)  # starting over: the folder's earlier run is not this one
     if cfg.normalization not in NORMALIZATION:
@@ -436,6 +445,34 @@ def train(cfg: TrainConfig) -> Path:
             save_resolved(cfg, tmp)
         mark_done(out, {"final": "final", "steps": step, "seed": cfg.seed})
     return final
+
+
+def _answer_finished(cfg: TrainConfig, out: Path) -> Path | None:
+    """What ``output_dir`` already holds means for this run: ``final`` when it is this run, finished
+    (nothing is rewritten); None when training should (re)start, after clearing a run away with
+    ``overwrite``.
+
+    Raises:
+        TrainError: exit 2, a finished run of another config (without ``overwrite``).
+    """
+    import logging
+
+    from eventvla.config import to_dict
+    from eventvla.io import DONE_MARKER, is_done
+    from eventvla.training import config_changes
+
+    if cfg.overwrite:
+        if (out / RUN_CONFIG).is_file() or (out / DONE_MARKER).is_file():  # only a training run folder is cleared
+            shutil.rmtree(out)
+        return None
+    if not is_done(out):
+        return None
+    changes = config_changes(out, to_dict(cfg), RESUMABLE_FIELDS)
+    if changes:
+        raise TrainError(f"{out}: already complete (_SUCCESS) with another config ({changes}); pass overwrite=true "
+                         "to train again there, or choose another output_dir", exit_code=EXIT_USAGE)
+    logging.getLogger(__name__).info("%s: already complete with this config (_SUCCESS); nothing to do", out)
+    return out / "final"
 
 
 def _open_rehearsal(cfg: TrainConfig, features: dict):

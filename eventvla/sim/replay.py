@@ -25,8 +25,8 @@ class ReplayConfig(TrialSettings):
 
     Attributes:
         output_dir: Where trial JSONs, ``summary.json`` and videos go.
-        method: One of ``sync dynamicvla rtc gap0 gap5 gap25 gap45 event event_oracle``.
-        setting: ``static_obstacle``, ``dynamic_obstacle``, ``moving_target`` or ``moving_target_static``.
+        method: A key of ``eventvla.sim.methods.METHODS`` (``eventvla replay --help`` lists them).
+        setting: A key of ``eventvla.sim.methods.SETTINGS``.
         trials: Number of trials; trial i uses world and flow-noise seed ``seed + i``.
     """
 

@@ -354,3 +354,25 @@ def test_rehearsal_mixes_seeded_base_frames_into_every_batch(dataset, tmp_path):
         train(load_config("finetune", TrainConfig, [*FAST, f"dataset_dir={dataset}", f"init_from={base}",
                                                     f"output_dir={tmp_path / 'bad'}", f"rehearsal.dataset_dir={dataset}",
                                                     "rehearsal.share=1.5"]))
+
+
+def test_a_finished_run_is_done_for_its_config_refused_for_another_and_redone_with_overwrite(dataset, tmp_path):
+    from typer.testing import CliRunner
+
+    from eventvla.cli import app
+
+    run = tmp_path / "base"
+    args = [*FAST, f"dataset_dir={dataset}", f"output_dir={run}", "steps=1", "checkpoint_every=1", "episodes=all"]
+    final = train(load_config("train_base", TrainConfig, args))
+    weights = final / "model.safetensors"
+    stamp = weights.stat().st_mtime_ns
+    assert train(load_config("train_base", TrainConfig, args)) == final  # the same config: done
+    assert weights.stat().st_mtime_ns == stamp  # nothing rewritten
+    result = CliRunner().invoke(app, ["train-base", *args, "optim.lr=0.5"])
+    assert result.exit_code == 2 and "overwrite=true" in result.output and "optim" in result.output
+    assert weights.stat().st_mtime_ns == stamp
+    again = train(load_config("train_base", TrainConfig, [*args, "optim.lr=0.5", "overwrite=true"]))
+    assert again == final and weights.stat().st_mtime_ns != stamp
+    assert json.loads((run / "run_config.json").read_text())["optim"]["lr"] == 0.5
+    printed = CliRunner().invoke(app, ["train-base", "--print-config"])
+    assert "overwrite: false" in printed.output

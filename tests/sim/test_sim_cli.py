@@ -41,3 +41,15 @@ def test_video_cli_writes_a_decodable_mp4(tmp_path):
     with av.open(str(path)) as c:
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     assert len(frames) > 60 and frames[0].shape == (64, 128, 3)
+
+
+def test_replay_help_lists_every_method_and_setting_of_the_one_source():
+    import re
+
+    from eventvla.sim.methods import METHODS, SETTINGS
+
+    result = CliRunner().invoke(app, ["replay", "--help"], env={"COLUMNS": "400", "TERMINAL_WIDTH": "400"})
+    assert result.exit_code == 0
+    text = re.sub(r"[\s│]+", "", result.output)  # rich wraps and boxes the help text
+    assert "method=" + "|".join(METHODS) in text and "event_featdist" in METHODS
+    assert "setting=" + "|".join(SETTINGS) in text
