@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from eventvla.ingest.errors import LogError
-from eventvla.ingest.readers import DecodeError, Log, RawMessage, Recovery, decoded, describe
+from eventvla.ingest.logfile import DecodeError, Log, RawMessage, Recovery, decoded, describe
 
 _MAGIC = re.compile(rb"#ROSBAG V2\.0\n")
 _OP_MSGDATA, _OP_CHUNK, _OP_CONNECTION = 2, 5, 7

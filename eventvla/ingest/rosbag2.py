@@ -8,7 +8,7 @@
    the storage files are read directly: mcap files by eventvla's MCAP reader (CRCs, loss report),
    sqlite3 files through their ``topics`` and ``messages`` tables (the stdlib ``sqlite3``), in
    blocks of rows; a block that cannot be read or decoded is skipped and reported like a corrupt
-   MCAP chunk (:class:`eventvla.ingest.readers.Recovery`).
+   MCAP chunk (:class:`eventvla.ingest.logfile.Recovery`).
 3. A topic still short of its count with nothing reported lost is a LogError naming the folder, the
    topic and both counts: a log never silently holds fewer messages than its metadata says.
 4. A folder without metadata.yaml (a split recording that was killed) is read file by file in the
@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from eventvla.ingest.errors import LogError
-from eventvla.ingest.readers import Log, RawMessage, Recovery, decoded, describe, merge_losses, read_mcap
+from eventvla.ingest.logfile import Log, RawMessage, Recovery, decoded, describe, merge_losses, read_mcap
 
 STORAGE_SUFFIXES = {".mcap": "mcap", ".db3": "sqlite3"}
 #: Rows of the ``messages`` table read (and lost, when damaged) together: a sqlite3 file's "chunk".

@@ -44,16 +44,15 @@ INSTRUCTIONS = {
 }
 
 
-def scene_xml(image_size: int = 128, distractors: bool = False) -> str:
-    """The MJCF of the world; ``image_size`` sizes the offscreen framebuffer; ``distractors`` adds the
-    distractor bodies (:mod:`eventvla.sim.distractors`; without them the MJCF is the one of before)."""
+def scene_xml(image_size: int = 128, extra_bodies: str = "") -> str:
+    """The MJCF of the world; ``image_size`` sizes the offscreen framebuffer; ``extra_bodies`` (MJCF) go at
+    the end of the worldbody (the world passes the distractors' bodies, :mod:`eventvla.sim.distractors`;
+    without them the MJCF is the one of before)."""
     size = max(int(image_size), 64)
     xml = _SCENE_XML.format(size=size)
-    if not distractors:
+    if not extra_bodies:
         return xml
-    from eventvla.sim.distractors import scene_xml_bodies
-
-    return xml.replace("  </worldbody>", scene_xml_bodies() + "\n  </worldbody>", 1)
+    return xml.replace("  </worldbody>", extra_bodies + "\n  </worldbody>", 1)
 
 
 _SCENE_XML = f"""

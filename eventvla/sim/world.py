@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from eventvla.sim.distractors import DistractorScene, draw_schedule, scene_xml_bodies
 from eventvla.sim.protocol import Perturbation, make_protocol
 from eventvla.sim.scene import (
     CONDITIONS,
@@ -145,7 +146,8 @@ class World:
         # the same, the physics does not depend on rendering
         self.lazy_images = bool(lazy_images)
         self._mj = mujoco
-        self.model = mujoco.MjModel.from_xml_string(scene_xml(cfg.image_size, distractors=cfg.distractors))
+        self.model = mujoco.MjModel.from_xml_string(
+            scene_xml(cfg.image_size, extra_bodies=scene_xml_bodies() if cfg.distractors else ""))
         self.data = mujoco.MjData(self.model)
         self._renderer = mujoco.Renderer(self.model, cfg.image_size, cfg.image_size) if cfg.render else None
         name = self.model
@@ -220,7 +222,6 @@ class World:
         self.distractors = []
         self._distraction = None
         if self.cfg.distractors:
-            from eventvla.sim.distractors import DistractorScene, draw_schedule
 
             self._distraction = DistractorScene(draw_schedule(self.cfg.seed, self.cfg.task, self.cfg.condition,
                                                               self.cfg.time_limit_s))

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from eventvla.sim.distractors import DISTRACTOR_KINDS, draw_schedule
+from eventvla.sim.distractors import DISTRACTOR_KINDS, draw_schedule, scene_xml_bodies
 from eventvla.sim.scene import scene_xml
 from eventvla.sim.teleop import ScriptedTeleop
 from eventvla.sim.world import World, WorldConfig
@@ -36,8 +36,8 @@ def _digest(world: World, seed: int, steps: int = 90) -> tuple[str, list]:
 @pytest.mark.parametrize("size", [128, 64])
 def test_the_mjcf_without_distractors_is_the_one_of_before(size):
     assert hashlib.sha256(scene_xml(size).encode()).hexdigest()[:16] == XML_SHA[size]
-    assert scene_xml(size, distractors=False) == scene_xml(size)
-    assert "distractor_walker" in scene_xml(size, distractors=True)
+    assert scene_xml(size, extra_bodies="") == scene_xml(size)
+    assert "distractor_walker" in scene_xml(size, extra_bodies=scene_xml_bodies())
 
 
 @pytest.mark.parametrize("task", ["pick_place", "moving_target"])
