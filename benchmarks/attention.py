@@ -5,7 +5,8 @@ times, alternating the two kernels round by round (so that the machine's drift f
 
 * ``chunk``: ``predict_chunk`` at batch 1 (a closed-loop request: the prefix and 10 flow steps);
 * ``chunk_b8``: the same at batch 8 (the lockstep benchmark's batched requests);
-* ``train``: a training step at batch 8 (forward, backward and the optimizer's step).
+* ``train``: a training step at batch ``--train-batch`` (forward, backward and the optimizer's step;
+  32 is train-base's batch, so its ratios between variants project train-base's time).
 
 It also reports the largest difference of the chunk between the two kernels. One torch thread, the
 benchmark worker's setting (``--threads`` to change it).
@@ -36,13 +37,14 @@ def _timed(fn, repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
-def _jobs(handle, torch, frames):
+def _jobs(handle, torch, frames, train_batch_size: int):
     one, eight = handle.make_batch(frames(1)), handle.make_batch(frames(8))
     noise1, noise8 = handle.flow_noise([0]), handle.flow_noise(list(range(8)))
-    raw = {k: torch.stack([f[k] for f in frames(8, seed=1)]) for k in frames(1)[0] if k != "task"}
-    raw["task"] = ["pick the cube"] * 8
-    raw["action"] = torch.rand(8, handle.pcfg.chunk_size, raw["observation.state"].shape[1]) * 0.2 - 0.1
-    raw["action_is_pad"] = torch.zeros(8, handle.pcfg.chunk_size, dtype=torch.bool)
+    n = train_batch_size
+    raw = {k: torch.stack([f[k] for f in frames(n, seed=1)]) for k in frames(1)[0] if k != "task"}
+    raw["task"] = ["pick the cube"] * n
+    raw["action"] = torch.rand(n, handle.pcfg.chunk_size, raw["observation.state"].shape[1]) * 0.2 - 0.1
+    raw["action_is_pad"] = torch.zeros(n, handle.pcfg.chunk_size, dtype=torch.bool)
     train_batch = handle.preprocess(raw)
     optimizer = torch.optim.AdamW(handle.policy.parameters(), lr=1e-5)
 
@@ -63,7 +65,7 @@ def _jobs(handle, torch, frames):
     return {"chunk": chunk(one, noise1), "chunk_b8": chunk(eight, noise8), "train": train_step}
 
 
-def measure(variant: str, rounds: int, repeats: int) -> dict:
+def measure(variant: str, rounds: int, repeats: int, train_batch_size: int = 8) -> dict:
     import torch
     from policy_helpers import FEATURES, frames, synthetic_stats
 
@@ -72,7 +74,7 @@ def measure(variant: str, rounds: int, repeats: int) -> dict:
     from eventvla.policy.variants import PolicyConfig
 
     handle = build_policy(PolicyConfig(variant=variant, device="cpu", image_size=84), FEATURES, synthetic_stats())
-    jobs = _jobs(handle, torch, frames)
+    jobs = _jobs(handle, torch, frames, train_batch_size)
     diffs = {}
     for kind in ("eager", "sdpa"):
         use_attention(handle.policy, kind)
@@ -96,12 +98,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="alternating eager/SDPA rounds (the median is kept)")
     parser.add_argument("--repeats", type=int, default=5, help="calls per timed round")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--train-batch", type=int, default=8, help="batch of the timed training step")
     args = parser.parse_args()
     import torch
 
     torch.set_num_threads(args.threads)
-    result = {"threads": args.threads, "image_size": 84, "torch": torch.__version__,
-              "variants": {v: measure(v, args.rounds, args.repeats) for v in args.variants}}
+    result = {"threads": args.threads, "image_size": 84, "train_batch": args.train_batch, "torch": torch.__version__,
+              "variants": {v: measure(v, args.rounds, args.repeats, args.train_batch) for v in args.variants}}
     print(json.dumps(result, indent=2))
 
 
