@@ -46,7 +46,7 @@ class TrainError(InputError):
 
 #: Keys that may change between the invocations of one run (budgets, bookkeeping, where the work runs).
 RESUMABLE_FIELDS = ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "num_workers", "resume",
-                    "max_steps_per_run", "cache_in_memory", "wandb")
+                    "max_steps_per_run", "cache_in_memory", "wandb", "overwrite")
 
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
@@ -462,7 +462,8 @@ def _answer_finished(cfg: TrainConfig, out: Path) -> Path | None:
     from eventvla.training import config_changes
 
     if cfg.overwrite:
-        if (out / RUN_CONFIG).is_file() or (out / DONE_MARKER).is_file():  # only a training run folder is cleared
+        # only a training run folder is cleared: a run's marker, fingerprint, checkpoints or per-task runs
+        if any((out / name).exists() for name in (RUN_CONFIG, DONE_MARKER, CHECKPOINTS, "tasks")):
             shutil.rmtree(out)
         return None
     if not is_done(out):

@@ -374,6 +374,9 @@ def test_a_finished_run_is_done_for_its_config_refused_for_another_and_redone_wi
     again = train(load_config("train_base", TrainConfig, [*args, "optim.lr=0.5", "overwrite=true"]))
     assert again == final and weights.stat().st_mtime_ns != stamp
     assert json.loads((run / "run_config.json").read_text())["optim"]["lr"] == 0.5
+    stamp = weights.stat().st_mtime_ns
+    assert train(load_config("train_base", TrainConfig, [*args, "optim.lr=0.5"])) == final  # done, without overwrite
+    assert weights.stat().st_mtime_ns == stamp
     printed = CliRunner().invoke(app, ["train-base", "--print-config"])
     assert "overwrite: false" in printed.output
 
