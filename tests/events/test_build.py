@@ -198,28 +198,14 @@ def test_cli_builds_and_reports(tiny_dataset, tiny_checkpoint, tmp_path):
 
 
 @pytest.mark.slow
-def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(reference, tiny_dataset, tiny_checkpoint, tmp_path):
+def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(reference, tiny_dataset, tiny_checkpoint, tmp_path,
+                                                               sigkill_cli):
     """A real kill: the CLI in a subprocess is SIGKILLed once its first group is committed."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
     out, ref_manifest = reference
     target = tmp_path / "events"
-    cmd = [sys.executable, "-m", "eventvla.cli", "build-events", "--dataset", str(tiny_dataset), "--checkpoint",
-           str(tiny_checkpoint), "--output", str(target), "repo_id=local/events_test", f"delay_steps={D}",
-           "batch_size=4", "episodes_per_group=1", "seed=5"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    try:
-        deadline = time.time() + 240
-        while not (target / "ranks" / "00000" / "00000.json").exists() and proc.poll() is None and time.time() < deadline:
-            time.sleep(0.05)
-        assert proc.poll() is None, "the run finished before it could be killed"
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
+    sigkill_cli(["build-events", "--dataset", str(tiny_dataset), "--checkpoint", str(tiny_checkpoint), "--output",
+                 str(target), "repo_id=local/events_test", f"delay_steps={D}", "batch_size=4", "episodes_per_group=1",
+                 "seed=5"], ready=lambda: (target / "ranks" / "00000" / "00000.json").exists())
     assert not (target / "_SUCCESS").exists()
     resumed = build_events(_cfg(tiny_dataset, tiny_checkpoint, target))
     assert resumed["shards"] == ref_manifest["shards"]

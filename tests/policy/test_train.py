@@ -382,30 +382,15 @@ def test_a_finished_run_is_done_for_its_config_refused_for_another_and_redone_wi
 
 
 @pytest.mark.slow
-def test_sigkilled_train_base_resumes_to_the_uninterrupted_weights(dataset, tmp_path):
+def test_sigkilled_train_base_resumes_to_the_uninterrupted_weights(dataset, tmp_path, sigkill_cli):
     """A real kill: train-base in a subprocess is SIGKILLed after its first checkpoint, then rerun; the
     result equals an uninterrupted run's weights (RNG, data order and optimizer state are restored)."""
-    import os
-    import signal
-    import subprocess
-    import time
-
     from safetensors.torch import load_file
 
     args = [*FAST, f"dataset_dir={dataset}", "steps=6", "checkpoint_every=2", "episodes=all", "seed=3"]
     reference = train(load_config("train_base", TrainConfig, [*args, f"output_dir={tmp_path / 'ref'}"]))
     run = tmp_path / "killed"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "eventvla.cli", "train-base", *args, f"output_dir={run}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
-    try:
-        deadline = time.time() + 240
-        while not (run / "checkpoints" / "last.json").exists() and proc.poll() is None and time.time() < deadline:
-            time.sleep(0.02)
-        assert proc.poll() is None, "the run finished before it could be killed"
-        proc.send_signal(signal.SIGKILL)
-    finally:
-        proc.wait(timeout=30)
+    sigkill_cli(["train-base", *args, f"output_dir={run}"], ready=lambda: (run / "checkpoints" / "last.json").exists())
     assert not (run / "_SUCCESS").exists()
     killed_at = json.loads((run / "checkpoints" / "last.json").read_text())["step"]
     assert 0 < killed_at < 6
