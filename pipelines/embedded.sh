@@ -49,12 +49,7 @@ stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${FINETUNE[@]}" dataset_di
   init_from="$RUN/base" output_dir="$RUN/finetune"
 stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" dataset_dir="$RUN/dataset" \
   checkpoint="$RUN/finetune/final" output_dir="$RUN/events"
-stage train-decoder "$RUN/decoder/_SUCCESS" $EV train-decoder "${DECODER[@]}" events_dir="$RUN/events" \
-  output_dir="$RUN/decoder"
-stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate "${CALIBRATE[@]}" decoder_dir="$RUN/decoder" \
-  events_dir="$RUN/events" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
-stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$RUN/finetune/final" decoder_dir="$RUN/decoder" \
-  thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
+estimator_stages "$RUN/events" "$RUN/finetune/final"  # train-decoder, calibrate, export (pipelines/lib.sh)
 stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCHMARK[@]}" bundle_dir="$RUN/bundle" \
   policy_dir="$RUN/finetune/final" output_dir="$RUN/benchmark"
 # The same comparison with the scripted expert answering every request: the scheduler without the policy.

@@ -42,12 +42,7 @@ else
   stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" "${EVENTS_LEVER[@]}" \
     dataset_dir="$SOURCE_RUN/dataset" checkpoint="$POLICY" output_dir="$RUN/events"
 fi
-stage train-decoder "$RUN/decoder/_SUCCESS" $EV train-decoder "${DECODER[@]}" "${DECODER_LEVER[@]}" \
-  events_dir="$EVENTS_DIR" output_dir="$RUN/decoder"
-stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate "${CALIBRATE[@]}" decoder_dir="$RUN/decoder" \
-  events_dir="$EVENTS_DIR" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
-stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$POLICY" decoder_dir="$RUN/decoder" \
-  thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
+estimator_stages "$EVENTS_DIR" "$POLICY" "${DECODER_LEVER[@]}"  # train-decoder, calibrate, export (pipelines/lib.sh)
 stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCH[@]}" bundle_dir="$RUN/bundle" \
   policy_dir="$POLICY" output_dir="$RUN/benchmark"
 echo "[$NAME] decoder: $RUN/decoder/metrics.json; thresholds: $RUN/thresholds.json; benchmark: $RUN/benchmark/"

@@ -26,3 +26,16 @@ stage() {
   kib=$(tail -n 1 "$rss" 2>/dev/null || true)
   printf '%s\t%d\t%s\n' "$name" $((SECONDS - start)) "$( [[ $kib =~ ^[0-9]+$ ]] && echo $((kib / 1024)) )" >> "$TIMINGS"
 }
+
+# estimator_stages EVENTS_DIR POLICY [train-decoder overrides...]: the event decoder on EVENTS_DIR, its
+# per-task thresholds and the bundle of POLICY with them, into $RUN (the embedded run and a lever's budget
+# point run the same three stages; the presets' DECODER and CALIBRATE come first, the overrides last).
+estimator_stages() {
+  local events=$1 policy=$2; shift 2
+  stage train-decoder "$RUN/decoder/_SUCCESS" $EV train-decoder "${DECODER[@]}" "$@" events_dir="$events" \
+    output_dir="$RUN/decoder"
+  stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate "${CALIBRATE[@]}" decoder_dir="$RUN/decoder" \
+    events_dir="$events" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
+  stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$policy" decoder_dir="$RUN/decoder" \
+    thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
+}
