@@ -50,7 +50,7 @@ from eventvla.episodes import (
     read_episode_infos,
     write_episode_infos,
 )
-from eventvla.errors import InputError, OutputExistsError, UsageError
+from eventvla.errors import InputError, MissingInputError, OutputExistsError, UsageError
 
 #: Columns of a tags file (CSV header or JSON keys); ``episode_index`` is required.
 TAG_FIELDS = ("episode_index", "condition", "task", "perturbation_frames")
@@ -137,14 +137,12 @@ def tag_episodes(cfg: TagConfig) -> list[EpisodeInfo]:
 
 def existing_tags(root: Path) -> dict[int, EpisodeInfo]:
     """The dataset's own tags by episode (its sidecar, else its episode columns; none when untagged)."""
-    import pyarrow.parquet as pq
-
     if (root / SIDECAR).is_file():
         return {e.episode_index: e for e in read_episode_infos(root)}
-    files = sorted((root / "data").glob("*/*.parquet"))
-    if files and CONDITION_COLUMN in pq.read_schema(files[0]).names:
+    try:  # the columns directly: read_episode_infos would also write a sidecar into the source dataset
         return {e.episode_index: e for e in infos_from_columns(root)}
-    return {}
+    except MissingInputError:  # no episode.condition column: an untagged dataset
+        return {}
 
 
 def resolve_tags(cfg: TagConfig, episodes: list[dict], existing: dict[int, EpisodeInfo]) -> list[EpisodeInfo]:
