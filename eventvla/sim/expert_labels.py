@@ -87,6 +87,7 @@ def expert_chunks(source: Path | str, actions: np.ndarray, horizon: int) -> np.n
     """
     from eventvla.sim.expert import imagine_chunk
     from eventvla.sim.record import DartNoise
+    from eventvla.sim.scene import CONTROL_HZ
     from eventvla.sim.world import World, WorldConfig
 
     source = Path(source)
@@ -95,24 +96,26 @@ def expert_chunks(source: Path | str, actions: np.ndarray, horizon: int) -> np.n
     steps = len(actions)
     wcfg = WorldConfig(task=info["task"], condition=info["condition"], seed=int(info["seed"]),
                        layout=rec.get("layout", "default"), static_scene=info.get("static_scene", "standing"),
-                       time_limit_s=steps / 30.0 + 1.0, render=False, image_size=16)
+                       time_limit_s=steps / CONTROL_HZ + 1.0, render=False, image_size=16)
     # (no distractors: they change no command, nobody reacts to them)
     delay_s = float(rec.get("reaction_delay_s", 0.3))
     dart = DartNoise(float(rec.get("dart_sigma_m", 0.0)), float(rec.get("dart_tau_s", 0.4)))
+    last_anchor = MAX_SKIP + steps - horizon  # the dataset's frame 0 may be any of the first MAX_SKIP + 1 ticks
+    chunks: list[np.ndarray] = []
     with World(wcfg) as world:
-        # the dataset's frame 0 is the first tick that every stream covers (the importer trims the rest):
-        # the re-simulated commands say which
-        commands = _simulate(world, wcfg.seed, delay_s, rec.get("moved_hand_side", "swerve"), dart, steps + MAX_SKIP)
-        first = next((o for o in range(MAX_SKIP + 1)
-                      if float(np.abs(commands[o:o + steps] - actions).max()) <= MATCH_TOL), None)
-        if first is None:
-            worst = float(np.abs(commands[:steps] - actions).max())
-            raise ExpertLabelError(f"{source}: the re-simulated operator's commands differ from the dataset's actions "
-                                   f"(by {worst:.2e} > {MATCH_TOL} from frame 0, and at every start up to "
-                                   f"{MAX_SKIP} ticks later): the log is not this episode's")
-        chunks: list[np.ndarray] = []
-        _simulate(world, wcfg.seed, delay_s, rec.get("moved_hand_side", "swerve"), dart, first + steps,
-                  plan=lambda t, mind, obs, scenes: chunks.append(imagine_chunk(
-                      mind.clone(), obs, t, scenes, horizon, mind.delay_steps, keep_minds=False)[0])
-                  if first <= t <= first + steps - horizon else None)
+        # one pass: the plan of every tick an anchor can fall on (a clone plans: the operator is unchanged)
+        commands = _simulate(world, wcfg.seed, delay_s, rec.get("moved_hand_side", "swerve"), dart, steps + MAX_SKIP,
+                             plan=lambda t, mind, obs, scenes: chunks.append(imagine_chunk(
+                                 mind.clone(), obs, t, scenes, horizon, mind.delay_steps, keep_minds=False)[0])
+                             if t <= last_anchor else None)
+    # the dataset's frame 0 is the first tick that every stream covers (the importer trims the rest): the
+    # re-simulated commands say which
+    first = next((o for o in range(MAX_SKIP + 1) if float(np.abs(commands[o:o + steps] - actions).max()) <= MATCH_TOL),
+                 None)
+    if first is None:
+        worst = float(np.abs(commands[:steps] - actions).max())
+        raise ExpertLabelError(f"{source}: the re-simulated operator's commands differ from the dataset's actions "
+                               f"(by {worst:.2e} > {MATCH_TOL} from frame 0, and at every start up to "
+                               f"{MAX_SKIP} ticks later): the log is not this episode's")
+    chunks = chunks[first:first + steps - horizon + 1]
     return np.asarray(chunks, np.float32)  # (anchors first .. first + T - H: dataset frames 0 .. T - H)
