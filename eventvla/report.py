@@ -223,13 +223,12 @@ def check_targets(run: Path | str, targets: Targets) -> list[dict]:
 
 def _distractor_targets(cells: dict, targets: Targets, add, with_ci) -> None:
     """The distractor settings' rows of :func:`check_targets` (none without a distractor setting run)."""
-    from eventvla.sim.benchmark import false_triggers_per_minute
     from eventvla.sim.methods import DISTRACTOR_SETTINGS
 
     for setting, base in DISTRACTOR_SETTINGS.items():
         if setting not in cells.get(targets.method, {}):
             continue
-        rates = [false_triggers_per_minute(cells.get(m, {}).get(setting) or {})
+        rates = [((cells.get(m, {}).get(setting) or {}).get("detection") or {}).get("false_triggers_per_static_minute")
                  for m in (targets.method, targets.distractor_reference)]
         add(f"{targets.method} false triggers / min on {setting} <= {targets.distractor_false_ratio_max:g}x "
             f"{targets.distractor_reference}'s",
@@ -271,7 +270,6 @@ def estimator_section(thresholds: dict | None, decoder_metrics: dict | None = No
 
 def _distractor_rows(task: str, subset: str, metrics: dict, results: dict) -> list[dict]:
     """The decoder's and the feature distance's rows on the distractors of ``task`` (none without any)."""
-    from eventvla.sim.benchmark import false_triggers_per_minute
     from eventvla.sim.methods import DISTRACTOR_SETTINGS, SETTINGS
 
     per_task = metrics.get("per_task", {}).get(task, {})
@@ -283,7 +281,8 @@ def _distractor_rows(task: str, subset: str, metrics: dict, results: dict) -> li
     for name, method, auroc, cams in (("decoder", "event", per_task.get("auroc_event_vs_distractor"), "all"),
                                       ("featdist", "event_featdist", fd_auroc, subset)):
         for setting in settings or ["-"]:
-            rate = false_triggers_per_minute(results.get("cells", {}).get(method, {}).get(setting) or {})
+            det = (results.get("cells", {}).get(method, {}).get(setting) or {}).get("detection") or {}
+            rate = det.get("false_triggers_per_static_minute")
             rows.append({"task": task, "estimator": name, "cameras": cams, "against": f"distractors ({setting})",
                          "held-out AUROC": "-" if auroc is None else round(float(auroc), 3), "detected": "-",
                          "median delay (s)": "-", "false triggers / static min": "-" if rate is None else round(rate, 1)})
