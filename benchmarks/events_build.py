@@ -120,7 +120,7 @@ def main() -> None:
     bare_inference(policy, dataset, ranges, episodes[:1], args.batch, 0)  # warm-up
 
     def cfg(out, **kw):
-        return BuildEventsConfig(dataset_dir=str(dataset_dir), repo_id="local/events_test", checkpoint=str(ckpt),
+        return BuildEventsConfig(dataset_dir=str(dataset_dir), repo_id="local/events_test", policy_dir=str(ckpt),
                                  output_dir=str(out), delay_steps=args.delay, batch_size=args.batch, overwrite=True, **kw)
 
     base_s, fast_s, fast_total_s = [], [], []

@@ -62,7 +62,7 @@ def load_config[T](command: str, schema: type[T], overrides: list[str] | tuple[s
     _writable(node)  # frozen dataclasses give read-only nodes, which Hydra cannot merge into
     _open_mappings(node)  # so that key={task: value} may name keys the default lacks, without '+'
     ConfigStore.instance().store(name=SCHEMA_DEFAULT, node=node)
-    overrides = [_group_file(o, schema) for o in overrides]
+    overrides = [_group_file(_renamed(o, schema), schema) for o in overrides]
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
             composed = compose(config_name=command, overrides=overrides)
@@ -70,6 +70,26 @@ def load_config[T](command: str, schema: type[T], overrides: list[str] | tuple[s
         return OmegaConf.to_object(composed)
     except (HydraException, OmegaConfBaseException) as err:
         raise ConfigError(f"config '{command}': {_describe(err)}") from err
+
+
+#: The class attribute of a schema that maps a renamed key to its new name (``{"old": "new"}``): the old
+#: key keeps working for one release, with a warning that names the new one.
+RENAMED_KEYS = "RENAMED_KEYS"
+
+
+def _renamed(override: str, schema: type) -> str:
+    """``old=value`` (or ``old.sub=value``) -> ``new=...`` for a key the schema renamed, with a warning."""
+    import logging
+
+    key, sep, value = override.partition("=")
+    prefix = key[: len(key) - len(key.lstrip("+~"))]
+    head, dot, rest = key[len(prefix):].partition(".")
+    new = getattr(schema, RENAMED_KEYS, {}).get(head)
+    if not sep or new is None:
+        return override
+    logging.getLogger(__name__).warning("warning: config key '%s' is deprecated and goes in the next release; "
+                                        "use '%s'", head, new)
+    return f"{prefix}{new}{dot}{rest}={value}"
 
 
 def _group_file(override: str, schema: type) -> str:

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from eventvla import stage
 from eventvla.images import resize_with_pad
 from eventvla.runtime.bundle import BUNDLE_JSON, FORMAT, FORMAT_VERSION, PARTS, THRESHOLDS_JSON, BundleError
 from eventvla.runtime.schedulers import SchedulerConfig, scheduler_params
@@ -176,7 +177,7 @@ def script_estimator(vision_encoder: nn.Module, decoder: nn.Module, n_cams: int,
 def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Module, meta: dict[str, Any],
                  thresholds_doc: dict[str, Any], *, device: str = "cpu", dtype: str = "float32",
                  verify_batch: int = 2, verify_atol: float = 1e-5, seed: int = 0, overwrite: bool = False,
-                 config_yaml: str | None = None) -> Path:
+                 config_yaml: str | None = None, run_record: dict[str, Any] | None = None) -> Path:
     """Scripts the estimator, checks it against the Python modules and writes the bundle atomically.
 
     Args:
@@ -242,6 +243,8 @@ def write_bundle(out_dir: Path | str, vision_encoder: nn.Module, decoder: nn.Mod
         atomic_write_json(tmp / THRESHOLDS_JSON, thresholds_doc)
         if config_yaml is not None:
             atomic_write_text(tmp / "config.yaml", config_yaml)
+        if run_record is not None:
+            stage.record(tmp, run_record)
         on_disk = {**doc, "files_sha256": {name: sha256_file(tmp / name)
                                            for name in (*PARTS.values(), THRESHOLDS_JSON)}}
         atomic_write_json(tmp / BUNDLE_JSON, on_disk)
@@ -308,8 +311,9 @@ def export_bundle(cfg: ExportConfig) -> Path:
 
     policy_dir, decoder_dir, thr_path = Path(cfg.policy_dir), Path(cfg.decoder_dir), Path(cfg.thresholds)
     out = Path(cfg.output_dir)
-    if out.exists() and not cfg.overwrite:
-        raise BundleError(f"export.output_dir = {out} exists; pass overwrite=true to replace it")
+    fp = stage.fingerprint(cfg, resumable=("overwrite",), inputs=("policy_dir", "decoder_dir", "thresholds"))
+    if stage.answer(out, fp, overwrite=cfg.overwrite, error=BundleError, atomic=True) == "done":
+        return out
     try:
         thresholds = load_thresholds(thr_path)
         decoder, dcfg, dmeta = load_decoder(decoder_dir)
@@ -356,6 +360,6 @@ def export_bundle(cfg: ExportConfig) -> Path:
     }
     return write_bundle(out, policy.vision_encoder(), decoder, meta, thresholds, device=cfg.device,
                         dtype=cfg.dtype, verify_batch=cfg.verify_batch, verify_atol=cfg.verify_atol,
-                        seed=cfg.seed, overwrite=cfg.overwrite, config_yaml=to_yaml(cfg))
+                        seed=cfg.seed, overwrite=True, config_yaml=to_yaml(cfg), run_record=fp)
 
 

@@ -1,5 +1,6 @@
 """The training spine shared by train-base, finetune and train-decoder: one learning-rate schedule, one
-checkpoint format for the resumable state, one "same run?" check (plain torch; no lerobot).
+checkpoint format for the resumable state (plain torch; no lerobot). The "same run?" answer to an
+output folder is every stage's: :mod:`eventvla.stage`.
 
 A training-state checkpoint is a folder of two files and holds no pickle:
 
@@ -11,7 +12,6 @@ Usage:
     sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(200, steps, final_ratio=0.1))
     save_training_state(ckpt_dir, opt, sched, {"step": step})
     counters = load_training_state(ckpt_dir, opt, sched)          # restores the RNGs too
-    ensure_same_run(out_dir, to_dict(cfg), ignore=("steps", "max_steps_per_run"), error=TrainError)
 """
 
 from __future__ import annotations
@@ -19,18 +19,17 @@ from __future__ import annotations
 import json
 import math
 import random
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from eventvla.errors import EXIT_USAGE, InputError
+from eventvla.errors import InputError
 
 STATE_TENSORS = "training_state.safetensors"
 STATE_JSON = "training_state.json"
-RUN_CONFIG = "run_config.json"
 
 
 def warmup_cosine(warmup_steps: int, total_steps: int, final_ratio: float) -> Callable[[int], float]:
@@ -127,47 +126,3 @@ def load_training_state(directory: Path | str, optimizer: torch.optim.Optimizer,
         scheduler.load_state_dict(doc["scheduler"])
     _set_rng_state(tensors, doc["rng"])
     return doc["counters"]
-
-
-def ensure_same_run(out_dir: Path | str, config: dict[str, Any], ignore: Iterable[str] = (),
-                    error: type[InputError] = InputError, record: bool = True) -> None:
-    """Records ``config`` (minus ``ignore``: keys that may change between invocations of one run, such
-    as a per-invocation step budget) in ``<out_dir>/run_config.json`` on the first call, and on a later
-    call refuses a config that differs, naming the keys. ``record=False`` only checks (a stage that
-    writes its whole output atomically records the config inside it, with :func:`record_run`).
-
-    Raises:
-        error: ``out_dir`` holds a run made with another config.
-    """
-    out = Path(out_dir)
-    changes = config_changes(out, config, ignore)
-    if changes is None:
-        if record:
-            record_run(out, config, ignore)
-    elif changes:
-        raise error(f"{out}: holds a run made with another config ({out / RUN_CONFIG}; {changes}); use a new "
-                    "output_dir, or overwrite=true to start over", exit_code=EXIT_USAGE)
-
-
-def config_changes(out_dir: Path | str, config: dict[str, Any], ignore: Iterable[str] = ()) -> str | None:
-    """How ``config`` differs from the run recorded in ``<out_dir>/run_config.json``: ``""`` when it is the
-    same run, the changed keys (``key: before -> now``, at most five) when not, None when none is recorded."""
-    saved = Path(out_dir) / RUN_CONFIG
-    if not saved.is_file():
-        return None
-    before, current = json.loads(saved.read_text()), _comparable(config, ignore)
-    changed = sorted(k for k in set(before) | set(current) if before.get(k) != current.get(k))
-    return ", ".join(f"{k}: {before.get(k)!r} -> {current.get(k)!r}" for k in changed[:5])
-
-
-def record_run(out_dir: Path | str, config: dict[str, Any], ignore: Iterable[str] = ()) -> None:
-    """Writes ``<out_dir>/run_config.json``: ``config`` minus ``ignore`` (what :func:`ensure_same_run` checks)."""
-    from eventvla.io import atomic_write_json
-
-    atomic_write_json(Path(out_dir) / RUN_CONFIG, _comparable(config, ignore))
-
-
-def _comparable(config: dict[str, Any], ignore: Iterable[str]) -> dict[str, Any]:
-    """``config`` as plain JSON values, without the keys in ``ignore``."""
-    ignored = set(ignore)
-    return {k: v for k, v in json.loads(json.dumps(config, default=str)).items() if k not in ignored}

@@ -48,7 +48,7 @@ stage import "$RUN/dataset/_SUCCESS" $EV import-logs "${IMPORT[@]}" inputs="[$RU
 stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${FINETUNE[@]}" dataset_dir="$RUN/dataset" \
   init_from="$RUN/base" output_dir="$RUN/finetune"
 stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" dataset_dir="$RUN/dataset" \
-  checkpoint="$RUN/finetune/final" output_dir="$RUN/events"
+  policy_dir="$RUN/finetune/final" output_dir="$RUN/events"
 estimator_stages "$RUN/events" "$RUN/finetune/final"  # train-decoder, calibrate, export (pipelines/lib.sh)
 stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCHMARK[@]}" bundle_dir="$RUN/bundle" \
   policy_dir="$RUN/finetune/final" output_dir="$RUN/benchmark"

@@ -57,15 +57,15 @@ stage finetune "$RUN/finetune/_SUCCESS" $EV finetune "${SHALLOW[@]}" $(base_size
   steps=4 checkpoint_every=2 \
   dataset_dir="$RUN/dataset" init_from="$RUN/pi05_shallow/base" output_dir="$RUN/finetune"
 stage build-events "$RUN/events/_SUCCESS" $EV build-events batch_size=4 "label_dims=[x,y]" dataset_dir="$RUN/dataset" \
-  checkpoint="$RUN/finetune/final" output_dir="$RUN/events"
+  policy_dir="$RUN/finetune/final" output_dir="$RUN/events"
 stage events-literal "$RUN/events_literal/_SUCCESS" $EV build-events batch_size=4 "label_dims=[x,y]" literal=true \
-  "episodes=[0]" dataset_dir="$RUN/dataset" checkpoint="$RUN/finetune/final" output_dir="$RUN/events_literal"
+  "episodes=[0]" dataset_dir="$RUN/dataset" policy_dir="$RUN/finetune/final" output_dir="$RUN/events_literal"
 stage events-check "$RUN/events_check.json" $PY benchmarks/fullsize_cpu.py compare-events --fast "$RUN/events" \
   --literal "$RUN/events_literal" --out "$RUN/events_check.json"
 stage train-decoder "$RUN/decoder/_SUCCESS" $EV train-decoder steps=20 eval_every=10 checkpoint_every=10 batch_size=8 \
   events_dir="$RUN/events" output_dir="$RUN/decoder"
 stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate decoder_dir="$RUN/decoder" events_dir="$RUN/events" \
-  output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
+  output_dir="$RUN/calibration" thresholds="$RUN/thresholds.json"
 stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$RUN/finetune_pi05/final" decoder_dir="$RUN/decoder" \
   thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
 stage bundle-cpu "$RUN/bundle_cpu.json" $PY benchmarks/fullsize_cpu.py bundle --bundle "$RUN/bundle" \

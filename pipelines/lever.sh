@@ -40,7 +40,7 @@ if [[ ${#EVENTS_LEVER[@]} -eq 0 ]]; then
   EVENTS_DIR=$SOURCE_RUN/events  # a decoder-only lever: the run's own event pairs
 else
   stage build-events "$RUN/events/_SUCCESS" $EV build-events "${EVENTS[@]}" "${EVENTS_LEVER[@]}" \
-    dataset_dir="$SOURCE_RUN/dataset" checkpoint="$POLICY" output_dir="$RUN/events"
+    dataset_dir="$SOURCE_RUN/dataset" policy_dir="$POLICY" output_dir="$RUN/events"
 fi
 estimator_stages "$EVENTS_DIR" "$POLICY" "${DECODER_LEVER[@]}"  # train-decoder, calibrate, export (pipelines/lib.sh)
 stage benchmark "$RUN/benchmark/_SUCCESS" $EV benchmark "${BENCH[@]}" bundle_dir="$RUN/bundle" \

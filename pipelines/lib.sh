@@ -35,7 +35,7 @@ estimator_stages() {
   stage train-decoder "$RUN/decoder/_SUCCESS" $EV train-decoder "${DECODER[@]}" "$@" events_dir="$events" \
     output_dir="$RUN/decoder"
   stage calibrate "$RUN/calibration/_SUCCESS" $EV calibrate "${CALIBRATE[@]}" decoder_dir="$RUN/decoder" \
-    events_dir="$events" output_dir="$RUN/calibration" thresholds_path="$RUN/thresholds.json"
+    events_dir="$events" output_dir="$RUN/calibration" thresholds="$RUN/thresholds.json"
   stage export "$RUN/bundle/_SUCCESS" $EV export policy_dir="$policy" decoder_dir="$RUN/decoder" \
     thresholds="$RUN/thresholds.json" output_dir="$RUN/bundle"
 }

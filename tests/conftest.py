@@ -34,3 +34,22 @@ def sigkill_cli_when(args: list[str], ready, timeout_s: float = 240) -> None:
 def sigkill_cli():
     """:func:`sigkill_cli_when`, as a fixture (the test folders are not packages)."""
     return sigkill_cli_when
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """The smoke preset of the embedded pipeline, run once per session through the real CLI (about 2
+    minutes on 2 cores): the run folder, the pipeline's environment and its stdout (one ``[stage] CMD``
+    line per stage)."""
+    import subprocess
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    repo = Path(__file__).resolve().parents[1]
+    root = tmp_path_factory.mktemp("smoke")
+    run = root / "run"
+    env = {**os.environ, "EVENTVLA_CACHE": str(root / "cache"), "EVENTVLA": str(repo / ".venv/bin/eventvla")}
+    res = subprocess.run([repo / "pipelines/embedded.sh", "smoke", run], capture_output=True, text=True,
+                         env=env, timeout=1500, cwd=repo)
+    return SimpleNamespace(run=run, cache=root / "cache", env=env, repo=repo, returncode=res.returncode,
+                           stdout=res.stdout, stderr=res.stderr)

@@ -13,12 +13,9 @@ STAGES = ("base-record", "base-import", "train-base", "record", "import", "finet
           "train-decoder", "calibrate", "export", "benchmark", "benchmark-expert")
 
 
-def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(tmp_path):
-    run = tmp_path / "run"
-    env = {**os.environ, "EVENTVLA_CACHE": str(tmp_path / "cache"), "EVENTVLA": str(REPO / ".venv/bin/eventvla")}
-    first = subprocess.run([REPO / "pipelines/embedded.sh", "smoke", run], capture_output=True, text=True,
-                           env=env, timeout=1500)
-    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+def test_smoke_pipeline_runs_to_the_report_and_a_rerun_skips_every_stage(smoke_run):
+    run, env = smoke_run.run, smoke_run.env
+    assert smoke_run.returncode == 0, smoke_run.stdout[-3000:] + smoke_run.stderr[-3000:]
     timed = [line.split("\t")[0] for line in (run / "timings.tsv").read_text().splitlines()]
     assert timed == list(STAGES)
     for marker in ("dataset/_SUCCESS", "finetune/_SUCCESS", "events/_SUCCESS", "decoder/_SUCCESS",

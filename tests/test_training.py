@@ -1,6 +1,5 @@
-"""The training spine: the schedule both loops use, the pickle-free training state, the same-run check."""
+"""The training spine: the schedule both loops use, the pickle-free training state."""
 
-import json
 import random
 
 import numpy as np
@@ -9,10 +8,8 @@ import torch
 
 from eventvla.errors import InputError
 from eventvla.training import (
-    RUN_CONFIG,
     STATE_JSON,
     STATE_TENSORS,
-    ensure_same_run,
     load_training_state,
     save_training_state,
     warmup_cosine,
@@ -71,11 +68,3 @@ def test_a_training_state_that_is_not_ours_is_refused_with_the_folder_named(tmp_
     _, opt, sched = _model_and_optim()
     with pytest.raises(InputError, match=f"{tmp_path}: not an eventvla training state"):
         load_training_state(tmp_path, opt, sched)
-
-
-def test_ensure_same_run_records_then_refuses_another_config_naming_the_keys(tmp_path):
-    ensure_same_run(tmp_path, {"lr": 0.1, "steps": 10, "seed": 0}, ignore=("steps",))
-    assert json.loads((tmp_path / RUN_CONFIG).read_text()) == {"lr": 0.1, "seed": 0}
-    ensure_same_run(tmp_path, {"lr": 0.1, "steps": 20, "seed": 0}, ignore=("steps",))  # steps may change
-    with pytest.raises(InputError, match=r"another config .*lr: 0.1 -> 0.2"):
-        ensure_same_run(tmp_path, {"lr": 0.2, "steps": 10, "seed": 0}, ignore=("steps",))

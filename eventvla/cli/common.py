@@ -70,6 +70,31 @@ def resolve_schema(schema_path: str) -> type:
     return getattr(importlib.import_module(module), name)
 
 
+def deprecated_flag(old: str, new: str, value: str | None) -> str | None:
+    """``value`` of a flag kept for one release, with a warning on stderr that names its replacement."""
+    if value is not None:
+        typer.secho(f"warning: {old} is deprecated and goes in the next release; use {new} "
+                    "(wherever they appear, -d means --dataset and -p --policy)", fg="yellow", err=True)
+    return value
+
+
+def configure_logging() -> None:
+    """eventvla's own log lines (a stage's "already complete", "resuming at step N", a renamed key's
+    warning) as plain lines on stderr; other libraries' loggers are left as they are."""
+    import logging
+
+    class Stderr(logging.StreamHandler):  # whatever sys.stderr is when a line is written (tests swap it)
+        stream = property(lambda self: sys.stderr, lambda self, _value: None)
+
+    logger = logging.getLogger("eventvla")
+    if not any(type(h).__name__ == "Stderr" for h in logger.handlers):
+        handler = Stderr()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
+
+
 def execute[T](command: str, schema: type[T], run: Callable[[T], Any], overrides: list[str] | None,
             print_config: bool, extra: list[str] = ()) -> Any:
     """Composes ``conf/<command>.yaml`` into ``schema``, then prints it or calls ``run(cfg)``.
@@ -78,6 +103,7 @@ def execute[T](command: str, schema: type[T], run: Callable[[T], Any], overrides
         extra: Overrides derived from real options (``--output`` -> ``output_dir=...``); the
             trailing overrides win over them.
     """
+    configure_logging()
     with reported_errors():
         cfg = load_config(command, schema, [*extra, *(overrides or [])])
         if print_config:

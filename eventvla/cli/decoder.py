@@ -12,7 +12,14 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import Overrides, PrintConfig, as_overrides, execute, register_schema
+from eventvla.cli.common import (
+    Overrides,
+    PrintConfig,
+    as_overrides,
+    deprecated_flag,
+    execute,
+    register_schema,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -46,7 +53,8 @@ def register(app: typer.Typer) -> None:
 
     @app.command("calibrate")
     def calibrate(
-        decoder: Annotated[str | None, typer.Option("--decoder", "-d", help="Decoder directory (train-decoder).")] = None,
+        decoder: Annotated[str | None, typer.Option("--decoder", help="Decoder directory (train-decoder).")] = None,
+        decoder_short: Annotated[str | None, typer.Option("-d", hidden=True)] = None,
         output: Annotated[str | None, typer.Option("--output", "-o", help="Report directory (figures, tables).")] = None,
         thresholds: Annotated[str | None, typer.Option("--thresholds", "-t", help="thresholds.json to write.")] = None,
         print_config: PrintConfig = False,
@@ -74,7 +82,8 @@ def register(app: typer.Typer) -> None:
                            f"delay {num(sim['trigger_delay_s_median'])} s")
             for warning in doc["warnings"]:
                 typer.secho(f"warning: {warning}", fg="yellow", err=True)
-            typer.echo(f"wrote {cfg.thresholds_path} and {cfg.output_dir}/")
+            typer.echo(f"wrote {cfg.thresholds} and {cfg.output_dir}/")
 
         execute("calibrate", CalibrateConfig, report, overrides, print_config,
-                extra=as_overrides(decoder_dir=decoder, output_dir=output, thresholds_path=thresholds))
+                extra=as_overrides(decoder_dir=decoder or deprecated_flag("-d", "--decoder", decoder_short),
+                                   output_dir=output, thresholds=thresholds))

@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import PrintConfig, as_overrides, execute, register_schema
+from eventvla.cli.common import PrintConfig, as_overrides, deprecated_flag, execute, register_schema
 
 
 def register(app: typer.Typer) -> None:
@@ -25,8 +25,9 @@ def register(app: typer.Typer) -> None:
                  "key=value (e.g. delay_steps=5 batch_size=32 pool=2 episodes=[0,3] literal=true).",
             show_default=False)] = None,
         dataset: Annotated[str | None, typer.Option("--dataset", "-d", help="LeRobot v3 dataset root.")] = None,
-        checkpoint: Annotated[str | None, typer.Option("--checkpoint", "-c",
-                                                       help="Fine-tuned policy checkpoint directory.")] = None,
+        policy: Annotated[str | None, typer.Option("--policy", "-p", help="Fine-tuned policy checkpoint directory "
+                                                   "(sets policy_dir).")] = None,
+        checkpoint: Annotated[str | None, typer.Option("--checkpoint", "-c", hidden=True)] = None,
         output: Annotated[str | None, typer.Option("--output", "-o", help="Events directory to write.")] = None,
         print_config: PrintConfig = False,
     ) -> None:
@@ -47,7 +48,8 @@ def register(app: typer.Typer) -> None:
         if any(w != "aggregate" for w in words):
             typer.secho(f"error: unexpected argument(s) {words}: only 'aggregate' or key=value", fg="red", err=True)
             raise typer.Exit(2)
-        extra = as_overrides(aggregate=True if words else None, dataset_dir=dataset, checkpoint=checkpoint,
+        extra = as_overrides(aggregate=True if words else None, dataset_dir=dataset,
+                             policy_dir=policy or deprecated_flag("--checkpoint/-c", "--policy/-p", checkpoint),
                              output_dir=output)
         execute("build_events", BuildEventsConfig, _run, overrides, print_config, extra=extra)
 

@@ -21,7 +21,12 @@ from eventvla.cli.common import PrintConfig, as_overrides, execute, register_sch
 def register(app: typer.Typer) -> None:
     register_schema("import_logs", "eventvla.ingest.config:ImportConfig", argv=("import-logs",))
     register_schema("tag_episodes", "eventvla.ingest.tag:TagConfig", argv=("tag-episodes",))
+    _register_import_logs(app)
+    _register_tag_episodes(app)
+    _register_inspect_log(app)
 
+
+def _register_import_logs(app: typer.Typer) -> None:
     @app.command("import-logs")
     def import_logs(
         paths: Annotated[list[str] | None, typer.Argument(
@@ -52,6 +57,8 @@ def register(app: typer.Typer) -> None:
                              dry_run=True if dry_run else None, skip_bad=True if skip_bad else None, workers=workers)
         execute("import_logs", ImportConfig, _run, overrides, print_config, extra=extra)
 
+
+def _register_tag_episodes(app: typer.Typer) -> None:
     @app.command("tag-episodes")
     def tag_episodes(
         args: Annotated[list[str] | None, typer.Argument(
@@ -86,6 +93,8 @@ def register(app: typer.Typer) -> None:
         extra = as_overrides(dataset_dir=words[0] if words else None, output_dir=output, tags_file=tags)
         execute("tag_episodes", TagConfig, _tagged, overrides, print_config, extra=extra)
 
+
+def _register_inspect_log(app: typer.Typer) -> None:
     @app.command("inspect-log")
     def inspect_log(
         path: Annotated[str, typer.Argument(help="A .mcap or .bag file, or a rosbag2 folder.", show_default=False)],

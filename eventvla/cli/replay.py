@@ -38,12 +38,18 @@ def register(app: typer.Typer) -> None:
         SETTINGS,
     )
 
-    names = {"methods": "|".join(METHODS), "settings": "|".join(SETTINGS)}
+    names = {"methods": " | ".join(METHODS), "settings": " | ".join(SETTINGS)}
 
     def with_names(fn):
         fn.__doc__ = fn.__doc__.format(**names)
         return fn
 
+    _register_replay(app, with_names)
+    _register_benchmark(app, with_names)
+    _register_replay_log(app)
+
+
+def _register_replay(app: typer.Typer, with_names) -> None:
     @app.command("replay")
     @with_names
     def replay(bundle: Bundle = None, policy: Policy = None, output: Output = None,
@@ -81,7 +87,10 @@ def register(app: typer.Typer) -> None:
         execute("replay", ReplayConfig, report, overrides, print_config,
                 extra=as_overrides(bundle_dir=bundle, policy_dir=policy, output_dir=output))
 
+
+def _register_benchmark(app: typer.Typer, with_names) -> None:
     @app.command("benchmark")
+    @with_names
     def benchmark(bundle: Bundle = None, policy: Policy = None, output: Output = None,
                   print_config: PrintConfig = False, overrides: Overrides = None) -> None:
         """The paper's comparison in simulation: every method x setting x trial (resumable, parallel).
@@ -89,12 +98,17 @@ def register(app: typer.Typer) -> None:
         Writes table2.csv|md (Task 1 stage-wise and full-task success, static and dynamic obstacle),
         task2.csv|md (moving target), smoothness.csv|md (jerk, transition jumps, executed actions per
         chunk), results.json, figures/aggregate.png and figures/execution_horizon.png. Keys:
-        methods=[event,event_oracle,sync,...] settings=[...] chunk_source=policy|expert trials=20
-        workers=2 seed=S time_limit_s=12; robustness.latencies=[fixed,jitter,spikes] adds the robustness
-        table (robustness.md: success, starved ticks, deadline misses, largest command jump per latency
-        model). Same seeds give the same tables on any machine (simulated time). Examples:
-        eventvla benchmark run_dir=runs/sim methods=[event,gap5] settings=[dynamic_obstacle] trials=4
-        eventvla benchmark run_dir=runs/sim chunk_source=expert trials=10 output_dir=runs/sim/benchmark_expert
+        methods=[a,b,...] (of {methods}), settings=[a,b,...] (of {settings}),
+        chunk_source=policy|expert trials=20 workers=2 seed=S time_limit_s=12;
+        robustness.latencies=[fixed,jitter,spikes] adds the robustness table (robustness.md: success,
+        starved ticks, deadline misses, largest command jump per latency model). Same seeds give the same
+        tables on any machine (simulated time). A finished output of the same config is left as it is;
+        other methods or settings on it run only their missing trials.
+
+        \b
+        Examples:
+          eventvla benchmark run_dir=runs/sim methods=[event,gap5] settings=[dynamic_obstacle] trials=4
+          eventvla benchmark run_dir=runs/sim chunk_source=expert trials=10 output_dir=runs/sim/benchmark_expert
         """
         from eventvla.sim.benchmark import BenchmarkConfig
         from eventvla.sim.benchmark import benchmark as run
@@ -111,6 +125,8 @@ def register(app: typer.Typer) -> None:
         execute("benchmark", BenchmarkConfig, report, overrides, print_config,
                 extra=as_overrides(bundle_dir=bundle, policy_dir=policy, output_dir=output))
 
+
+def _register_replay_log(app: typer.Typer) -> None:
     @app.command("replay-log")
     def replay_log(bundle: Bundle = None,
                    dataset: Annotated[str | None, typer.Option("--dataset", "-d", help="LeRobot dataset folder "
@@ -122,8 +138,11 @@ def register(app: typer.Typer) -> None:
         rate, two consecutive scores over the task's threshold -> trigger). Writes
         episode_<i>.json (scores, triggers, perturbations and each one's detection delay) and
         episode_<i>.png (score, threshold, trigger and perturbation marks). Keys: episode=I
-        (default: the first dynamic one), threshold_task=pick_place. Example:
-        eventvla replay-log run_dir=runs/sim episode=41
+        (default: the first dynamic one), threshold_task=pick_place.
+
+        \b
+        Example:
+          eventvla replay-log run_dir=runs/sim episode=41
         """
         from eventvla.events.openloop import ReplayLogConfig
         from eventvla.events.openloop import replay_log as run

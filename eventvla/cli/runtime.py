@@ -12,7 +12,14 @@ from typing import Annotated
 
 import typer
 
-from eventvla.cli.common import Overrides, PrintConfig, as_overrides, execute, register_schema
+from eventvla.cli.common import (
+    Overrides,
+    PrintConfig,
+    as_overrides,
+    deprecated_flag,
+    execute,
+    register_schema,
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -22,8 +29,9 @@ def register(app: typer.Typer) -> None:
     def export(
         policy: Annotated[str | None, typer.Option("--policy", "-p", help="Fine-tuned policy checkpoint "
                                                    "(default: <run_dir>/finetune/final).")] = None,
-        decoder: Annotated[str | None, typer.Option("--decoder", "-d", help="Decoder directory "
+        decoder: Annotated[str | None, typer.Option("--decoder", help="Decoder directory "
                                                     "(default: <run_dir>/decoder).")] = None,
+        decoder_short: Annotated[str | None, typer.Option("-d", hidden=True)] = None,
         thresholds: Annotated[str | None, typer.Option("--thresholds", "-t", help="thresholds.json "
                                                        "(default: <run_dir>/thresholds.json).")] = None,
         output: Annotated[str | None, typer.Option("--output", "-o", help="Bundle folder to write "
@@ -54,4 +62,5 @@ def register(app: typer.Typer) -> None:
                        f"max |bundle - python| {meta['verification']['max_abs_diff']:.2g}; thresholds: {tasks})")
 
         execute("export", ExportConfig, run, overrides, print_config,
-                extra=as_overrides(policy_dir=policy, decoder_dir=decoder, thresholds=thresholds, output_dir=output))
+                extra=as_overrides(policy_dir=policy, decoder_dir=decoder or deprecated_flag("-d", "--decoder", decoder_short),
+                                   thresholds=thresholds, output_dir=output))

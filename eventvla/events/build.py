@@ -12,7 +12,7 @@ else ``LOCAL_RANK``/``LOCAL_WORLD_SIZE``), episodes round-robin; each rank commi
 last rank to finish aggregates the manifest (or run ``aggregate=true`` afterwards).
 
 Usage:
-    cfg = BuildEventsConfig(dataset_dir="runs/x/dataset", checkpoint="runs/x/finetune/final",
+    cfg = BuildEventsConfig(dataset_dir="runs/x/dataset", policy_dir="runs/x/finetune/final",
                             output_dir="runs/x/events")
     manifest = build_events(cfg)
 """
@@ -21,12 +21,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -40,9 +39,9 @@ from eventvla.events.shards import (
     pairs_table,
     ranks_done,
 )
-from eventvla.io import atomic_write_json, is_done, rank_and_world
+from eventvla.io import atomic_write_json, rank_and_world
 from eventvla.keys import ACTION
-from eventvla.training import RUN_CONFIG, ensure_same_run
+from eventvla.stage import RUN_CONFIG
 
 SEED_RULE = "int.from_bytes(blake2b(f'{seed}:{episode}:{anchor}', digest_size=8), 'little') >> 1"
 #: Where a pair's label comes from (``BuildEventsConfig.labels``).
@@ -58,7 +57,8 @@ class BuildEventsConfig:
     Attributes:
         dataset_dir: Root of the LeRobot v3 dataset (with ``meta/eventvla_episodes.jsonl``).
         repo_id: The dataset's repo id (a label; nothing is downloaded).
-        checkpoint: A policy checkpoint directory ``load_policy`` accepts (the fine-tuned policy).
+        policy_dir: A policy checkpoint directory ``load_policy`` accepts (the fine-tuned policy); the key
+            was ``checkpoint`` (still read, with a warning, for one release).
         output_dir: The events directory written (data/README.md section 3).
         variant: Expected policy variant (``tiny`` | ``pi05``); empty accepts the checkpoint's.
         device: Overrides the checkpoint's device (``cpu``, ``cuda``, ``auto``); empty keeps it.
@@ -97,7 +97,7 @@ class BuildEventsConfig:
 
     dataset_dir: str = ""
     repo_id: str = "eventvla/dataset"
-    checkpoint: str = ""
+    policy_dir: str = ""
     output_dir: str = "events"
     variant: str = ""
     device: str = ""
@@ -121,6 +121,7 @@ class BuildEventsConfig:
     row_group_mib: float = 32.0
     max_file_mib: float = 1024.0
     compression_level: int = 3
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"checkpoint": "policy_dir"}
 
 
 class BuildEventsError(InputError):
@@ -165,25 +166,23 @@ def episode_actions(dataset, start: int, stop: int) -> np.ndarray:
                       dtype=np.float32)
 
 
-def _fingerprint(cfg: BuildEventsConfig, checkpoint_sha: str) -> dict[str, Any]:
+def _open_output(cfg: BuildEventsConfig, out: Path, ckpt: Path, world: int) -> str:
+    """The answer to what ``output_dir`` holds (:func:`eventvla.stage.answer`): "done", "resume" or "new"
+    (recorded). The fingerprint, ``run_config.json``, is the config without the per-rank fields, with the
+    dataset and the checkpoint by what they hold, and the world size (how episodes map to ranks), which
+    the aggregation reads back."""
+    from eventvla import stage
     from eventvla.config import to_dict
+    from eventvla.provenance import sha256_tree
 
-    conf = {k: v for k, v in to_dict(cfg).items() if k not in _RUNTIME_FIELDS}
-    return {"config": conf, "checkpoint_sha256": checkpoint_sha}
-
-
-def _open_output(cfg: BuildEventsConfig, out: Path, fingerprint: dict, world: int) -> None:
-    """Creates output_dir, or checks that it holds a build of the same config, checkpoint and world size.
-
-    Its one fingerprint file is ``run_config.json`` (:func:`eventvla.training.ensure_same_run`, as every
-    resumable stage): the config without the per-rank fields, the checkpoint's sha256 and the world size,
-    which the aggregation reads back.
-    """
-    if cfg.overwrite and out.exists():
-        shutil.rmtree(out)
-    # config, checkpoint and world size (how episodes map to ranks) must be the build's own
-    ensure_same_run(out, {**fingerprint["config"], "checkpoint_sha256": fingerprint["checkpoint_sha256"],
-                          "world_size": world}, error=BuildEventsError)
+    fp = stage.fingerprint(cfg, resumable=_RUNTIME_FIELDS, inputs=("dataset_dir", "policy_dir"),
+                           extra={"world_size": world})
+    state = stage.answer(out, fp, overwrite=cfg.overwrite, error=BuildEventsError,
+                         legacy=lambda: {**stage.legacy_record(to_dict(cfg), _RUNTIME_FIELDS, cfg.RENAMED_KEYS),
+                                         "checkpoint_sha256": sha256_tree(ckpt), "world_size": world})
+    if state == "new":
+        stage.record(out, fp)
+    return state
 
 
 def _select_episodes(cfg: BuildEventsConfig, root: Path, ranges: dict[int, tuple[int, int]]):
@@ -274,15 +273,14 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     Raises:
         BuildEventsError: bad dataset, sidecar, checkpoint or output_dir (the message names which).
     """
-    from eventvla.config import save_resolved, to_dict
-    from eventvla.provenance import git_commit, sha256_tree, versions
+    from eventvla.config import save_resolved
 
     out = Path(cfg.output_dir)
     rank, world = dist_env(cfg)
     if cfg.aggregate:
         return _aggregate_only(out)
     validate(cfg)
-    root, ckpt = Path(cfg.dataset_dir), Path(cfg.checkpoint)
+    root, ckpt = Path(cfg.dataset_dir), Path(cfg.policy_dir)
     info_path = root / "meta" / "info.json"
     if not info_path.is_file():
         raise BuildEventsError(f"dataset_dir={root}: no meta/info.json (expected a LeRobot v3 dataset)")
@@ -294,38 +292,12 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
         raise BuildEventsError(f"delay_steps={cfg.delay_steps}: must be below the checkpoint's chunk size {horizon}")
     if cfg.labels == "annotated":
         _check_markers(cfg, root)  # before anything is written
-    fingerprint = _fingerprint(cfg, sha256_tree(ckpt))
-    if is_done(out) and (out / RUN_CONFIG).is_file() and not cfg.overwrite:
-        _open_output(cfg, out, fingerprint, world)  # same settings, or a clear error
+    if _open_output(cfg, out, ckpt, world) == "done":
         return json.loads((out / "manifest.json").read_text())
-    _open_output(cfg, out, fingerprint, world)
 
-    from eventvla.lerobot_datasets import lerobot_dataset
-
-    dataset = lerobot_dataset(cfg.repo_id, root=root)
-    missing_cams = [c for c in policy.cameras if c not in dataset.meta.features]
-    if missing_cams:
-        raise BuildEventsError(f"{root}: the policy's cameras {missing_cams} are not dataset features")
-    ranges = episode_ranges(dataset)
+    dataset, ranges = _open_dataset(cfg, policy, root)
     selected = _select_episodes(cfg, root, ranges)
-    n_cams, tokens, width = policy.feature_shape
-    side = int(round(tokens ** 0.5))
-    if cfg.pool > 1 and (side * side != tokens or side % cfg.pool):
-        raise BuildEventsError(f"pool={cfg.pool}: the {tokens} tokens per camera do not form a grid divisible by it")
-    run_info = {
-        "chunk_size": horizon, "delay_steps": cfg.delay_steps, "num_prefix": num_k, "fps": float(dataset.meta.fps),
-        "cameras": list(policy.cameras), "feature_shape": [n_cams, tokens // cfg.pool ** 2, width],
-        "pool": cfg.pool, "variant": policy.variant, "checkpoint": str(ckpt),
-        "checkpoint_sha256": fingerprint["checkpoint_sha256"], "dataset_dir": str(root), "base_seed": cfg.seed,
-        "seed_rule": SEED_RULE, "noise_scale": float(cfg.noise_scale), "literal": cfg.literal,
-        "labels": cfg.labels, "noise_samples": cfg.noise_samples,
-        "label_space": "policy.normalize_actions (absolute-action q01/q99 -> [-1, 1])",
-        "label_dims": list(cfg.label_dims) if dims is not None else list(action_names or []),
-        "feature_source": "anchor frames: the predict call's own forward (projector output); "
-                          "frames T-H+1..T-1: policy.vision_encoder()",
-        "config": {k: v for k, v in to_dict(cfg).items() if k not in ("rank", "world_size")},
-        "versions": versions(), "git": git_commit(),
-    }
+    run_info = _run_info(cfg, policy, dataset, ckpt, root, dims, action_names)
     atomic_write_json(out / "ranks" / "run_info.json", run_info)
     layout = ShardLayout(row_group_bytes=int(cfg.row_group_mib * 2**20), max_file_bytes=int(cfg.max_file_mib * 2**20),
                          compression_level=cfg.compression_level)
@@ -362,15 +334,54 @@ def build_events(cfg: BuildEventsConfig, hook: Callable[[str, int], None] | None
     return summary
 
 
+def _open_dataset(cfg: BuildEventsConfig, policy, root: Path):
+    """The dataset and its episode frame ranges, checked against the policy's cameras and feature grid."""
+    from eventvla.lerobot_datasets import lerobot_dataset
+
+    dataset = lerobot_dataset(cfg.repo_id, root=root)
+    missing_cams = [c for c in policy.cameras if c not in dataset.meta.features]
+    if missing_cams:
+        raise BuildEventsError(f"{root}: the policy's cameras {missing_cams} are not dataset features")
+    tokens = policy.feature_shape[1]
+    side = int(round(tokens ** 0.5))
+    if cfg.pool > 1 and (side * side != tokens or side % cfg.pool):
+        raise BuildEventsError(f"pool={cfg.pool}: the {tokens} tokens per camera do not form a grid divisible by it")
+    return dataset, episode_ranges(dataset)
+
+
+def _run_info(cfg: BuildEventsConfig, policy, dataset, ckpt: Path, root: Path, dims, action_names) -> dict[str, Any]:
+    """``ranks/run_info.json``: what the aggregation writes into the manifest (the labels' settings and
+    provenance)."""
+    from eventvla.config import to_dict
+    from eventvla.provenance import git_commit, sha256_tree, versions
+
+    horizon = policy.chunk_size
+    n_cams, tokens, width = policy.feature_shape
+    return {
+        "chunk_size": horizon, "delay_steps": cfg.delay_steps, "num_prefix": horizon - cfg.delay_steps, "fps": float(dataset.meta.fps),
+        "cameras": list(policy.cameras), "feature_shape": [n_cams, tokens // cfg.pool ** 2, width],
+        "pool": cfg.pool, "variant": policy.variant, "checkpoint": str(ckpt),
+        "checkpoint_sha256": sha256_tree(ckpt), "dataset_dir": str(root), "base_seed": cfg.seed,
+        "seed_rule": SEED_RULE, "noise_scale": float(cfg.noise_scale), "literal": cfg.literal,
+        "labels": cfg.labels, "noise_samples": cfg.noise_samples,
+        "label_space": "policy.normalize_actions (absolute-action q01/q99 -> [-1, 1])",
+        "label_dims": list(cfg.label_dims) if dims is not None else list(action_names or []),
+        "feature_source": "anchor frames: the predict call's own forward (projector output); "
+                          "frames T-H+1..T-1: policy.vision_encoder()",
+        "config": {k: v for k, v in to_dict(cfg).items() if k not in ("rank", "world_size")},
+        "versions": versions(), "git": git_commit(),
+    }
+
+
 def _load(cfg: BuildEventsConfig, ckpt: Path):
     from eventvla.policy.adapter import PolicyCheckpointError, load_policy
 
     if not ckpt.is_dir():
-        raise BuildEventsError(f"checkpoint={ckpt}: not a directory (expected a policy checkpoint)")
+        raise BuildEventsError(f"policy_dir={ckpt}: not a directory (expected a policy checkpoint)")
     try:
         policy = load_policy(ckpt, expect_variant=cfg.variant or None, device=cfg.device or None)
     except PolicyCheckpointError as err:
-        raise BuildEventsError(f"checkpoint: {err}") from err
+        raise BuildEventsError(f"policy_dir: {err}") from err
     policy.noise_scale = float(cfg.noise_scale)
     return policy
 

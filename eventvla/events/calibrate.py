@@ -20,7 +20,7 @@ perturbation frame p of a dynamic episode, the delay to the first trigger after 
 new inference of any kind, which is when the policy sees the change).
 
 Usage:
-    eventvla calibrate decoder_dir=runs/sim/decoder thresholds_path=runs/sim/thresholds.json
+    eventvla calibrate decoder_dir=runs/sim/decoder thresholds=runs/sim/thresholds.json
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -68,7 +68,8 @@ class CalibrateConfig:
         decoder_dir: Output of ``eventvla train-decoder``.
         events_dir: Event shards; empty = the directory recorded in the decoder's metadata.
         output_dir: Figures, tables and the trigger simulation.
-        thresholds_path: Where ``thresholds.json`` is written (also copied into ``output_dir``).
+        thresholds: Where ``thresholds.json`` is written (also copied into ``output_dir``); the key was
+            ``thresholds_path`` (still read, with a warning, for one release).
         percentile: Percentile of the static scores used as the threshold.
         consecutive: Consecutive exceedances that declare an event.
         held_out_only: Use the decoder's validation episodes where possible (else every episode).
@@ -87,7 +88,8 @@ class CalibrateConfig:
     decoder_dir: str = "runs/sim/decoder"
     events_dir: str = ""
     output_dir: str = "runs/sim/calibration"
-    thresholds_path: str = "runs/sim/thresholds.json"
+    thresholds: str = "runs/sim/thresholds.json"
+    RENAMED_KEYS: ClassVar[dict[str, str]] = {"thresholds_path": "thresholds"}
     percentile: float = 90.0
     consecutive: int = 2
     held_out_only: bool = True
@@ -226,39 +228,29 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
     Raises:
         CalibrationError: a task without static episodes, a decoder without a split, bad settings.
     """
-    import datetime
 
     import torch
 
+    from eventvla import stage
     from eventvla.config import save_resolved, to_dict
-    from eventvla.events.decoder import WEIGHTS_FILE, load_decoder
-    from eventvla.events.shards import EventStore
+    from eventvla.events.decoder import load_decoder
     from eventvla.events.train import load_pairs, predict_pairs
     from eventvla.io import atomic_dir, atomic_write_json, is_done
-    from eventvla.provenance import git_commit, sha256_file, versions
-    from eventvla.training import ensure_same_run, record_run
 
     out = Path(cfg.output_dir)
-    same_run = {"config": to_dict(cfg), "ignore": ("overwrite", "threads", "batch_size")}
-    if not cfg.overwrite:
-        ensure_same_run(out, **same_run, error=CalibrationError, record=False)
-    if is_done(out) and not cfg.overwrite and Path(cfg.thresholds_path).is_file():
-        log.info("%s: already complete, skipping", out)
-        return json.loads(Path(cfg.thresholds_path).read_text())
+    resumable = ("overwrite", "threads", "batch_size")
+    fp = stage.fingerprint(cfg, resumable=resumable, inputs=("decoder_dir", "events_dir"),
+                           outputs=("output_dir", "thresholds"))
+    state = stage.answer(out, fp, overwrite=cfg.overwrite, error=CalibrationError,
+                         legacy=stage.legacy_record(to_dict(cfg), resumable, CalibrateConfig.RENAMED_KEYS),
+                         finished=is_done(out) and Path(cfg.thresholds).is_file(), atomic=True)
+    if state == "done":
+        return json.loads(Path(cfg.thresholds).read_text())
     if cfg.consecutive < 1:
         raise CalibrationError(f"consecutive = {cfg.consecutive}: expected >= 1")
     torch.set_num_threads(cfg.threads)
     model, dcfg, meta = load_decoder(cfg.decoder_dir)
-    events_dir = cfg.events_dir or meta.get("events_dir", "")
-    if not events_dir:
-        raise CalibrationError(f"{cfg.decoder_dir}: no events_dir in its metadata; set events_dir=")
-    store = EventStore(events_dir)
-    fps = float(store.manifest.get("fps", cfg.fps))
-    # H and d are the events' own (build-events records them); thresholds.json carries them on to export
-    H, d = int(store.manifest.get("chunk_size") or 0), int(store.manifest.get("delay_steps") or 0)
-    if H <= 0 or d <= 0:
-        raise CalibrationError(f"{events_dir}/manifest.json: fields 'chunk_size' and 'delay_steps' missing; "
-                               "rebuild the events with `eventvla build-events`")
+    store, events_dir, fps, H, d = _open_events(cfg, meta)
     held_out = set(meta["split"]["val"]) if cfg.held_out_only and "split" in meta else None
     warnings: list[str] = []
     if cfg.held_out_only and held_out is None:
@@ -270,13 +262,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                                       pairs["current_frame"], cfg.batch_size, desc=desc)
         return pairs
 
-    if cfg.featdist.enabled and cfg.featdist.cameras:  # a bad camera name fails before any work
-        from eventvla.events.featdist import camera_subsets, choose_cameras
-
-        try:
-            choose_cameras({}, list(cfg.featdist.cameras), camera_subsets(store.cameras))
-        except ValueError as err:
-            raise CalibrationError(f"{err} (cameras of {events_dir}: {list(store.cameras)})") from err
+    _check_featdist_cameras(cfg, store, events_dir)  # a bad camera name fails before any work
     tasks = sorted({e["task"] for e in store.episodes})
     by_index = {int(e["episode_index"]): e for e in store.episodes}
     entries, distributions, sims, fd_entries, fd_sims = {}, {}, {}, {}, {}
@@ -287,12 +273,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
             log.warning(warning)
         static = score(static_eps, cfg.anchor_stride, f"{task} static")
         threshold = percentile_threshold(static["pred"], cfg.percentile)
-        dyn_all = sorted(i for i, e in by_index.items() if e["task"] == task and e["condition"] == "dynamic")
-        dyn_eps = [i for i in dyn_all if held_out is None or i in held_out] or dyn_all
-        if dyn_eps and not any(list(by_index[i]["perturbation_frames"] or []) for i in dyn_eps):
-            warnings.append(f"task {task!r}: its {len(dyn_eps)} dynamic episode(s) have no perturbation frames: "
-                            "detections and trigger delays are absent (null); give the frames with "
-                            "`eventvla tag-episodes DATASET perturbations={EPISODE:[FRAMES]}` and rebuild the events")
+        dyn_eps = _dynamic_episodes(by_index, task, held_out, warnings)
         dynamic = score(dyn_eps, cfg.dynamic_anchor_stride, f"{task} dynamic")
         entries[task] = {"threshold": threshold, "n_static_pairs": int(len(static["pred"])),
                          "n_static_episodes": len(static_eps), "static_episodes": static_eps, "source": source,
@@ -308,23 +289,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
             fd_entries[task], fd_sims[task] = _calibrate_featdist(store, task, static, static_eps, dyn_eps, by_index,
                                                                   meta, held_out, H, d, fps, cfg)
 
-    decoder_dir = Path(cfg.decoder_dir)
-    doc = {"percentile": cfg.percentile, "percentile_method": PERCENTILE_METHOD, "consecutive": cfg.consecutive,
-           "score_units": "Algorithm 1 event score (prefix MSE, policy-normalised action space)",
-           "estimator_every_steps": cfg.estimator_every, "chunk_size": H, "delay_steps": d, "fps": fps,
-           "tasks": entries, "warnings": warnings,
-           "trigger_simulation": {t: s["summary"] for t, s in sims.items()},
-           "featdist": None if not cfg.featdist.enabled else {
-               "score": "RMS feature difference (anchor vs current) over the task's cameras (eventvla.events.featdist)",
-               "selection": "cameras by AUROC on the decoder's training episodes; held-out AUROC on its validation "
-                            f"episodes; threshold the P{cfg.percentile:g} of static held-out scores",
-               "tasks": fd_entries, "trigger_simulation": {t: s["summary"] for t, s in fd_sims.items()}},
-           "decoder": {"dir": str(decoder_dir.resolve()), "weights_sha256": sha256_file(decoder_dir / WEIGHTS_FILE),
-                       "steps": meta.get("steps"), "score_scale": dcfg.score_scale},
-           "events": {"dir": str(Path(events_dir).resolve()),
-                      "manifest_sha256": sha256_file(Path(events_dir) / "manifest.json")},
-           "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-           "versions": versions(), "git": git_commit()}
+    doc = _thresholds_doc(cfg, entries, warnings, sims, fd_entries, fd_sims, dcfg, meta, events_dir, H, d, fps)
     with atomic_dir(out, overwrite=True) as tmp:
         write_report(tmp, distributions, entries, sims, cfg.percentile, cfg.hist_bins, fd_entries, fd_sims)
         atomic_write_json(tmp / "trigger_simulation.json", sims)
@@ -332,10 +297,77 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
             atomic_write_json(tmp / "trigger_simulation_featdist.json", fd_sims)
         atomic_write_json(tmp / "thresholds.json", doc)
         save_resolved(cfg, tmp)
-        record_run(tmp, **same_run)
+        stage.record(tmp, fp)
         atomic_write_json(tmp / "_SUCCESS", {"tasks": tasks})
-    atomic_write_json(cfg.thresholds_path, doc)
+    atomic_write_json(cfg.thresholds, doc)
     return doc
+
+
+def _dynamic_episodes(by_index: dict[int, dict], task: str, held_out: set[int] | None, warnings: list[str]) -> list[int]:
+    """The task's dynamic episodes the detections are read on (held out, where any are); warns when none
+    has perturbation frames."""
+    dyn_all = sorted(i for i, e in by_index.items() if e["task"] == task and e["condition"] == "dynamic")
+    dyn_eps = [i for i in dyn_all if held_out is None or i in held_out] or dyn_all
+    if dyn_eps and not any(list(by_index[i]["perturbation_frames"] or []) for i in dyn_eps):
+        warnings.append(f"task {task!r}: its {len(dyn_eps)} dynamic episode(s) have no perturbation frames: "
+                        "detections and trigger delays are absent (null); give the frames with "
+                        "`eventvla tag-episodes DATASET perturbations={EPISODE:[FRAMES]}` and rebuild the events")
+    return dyn_eps
+
+
+def _open_events(cfg: CalibrateConfig, meta: dict):
+    """The decoder's event pairs (``events_dir``, else the decoder's own): the store, its folder, fps and
+    the H and d it was built with (build-events records them; thresholds.json carries them on to export)."""
+    from eventvla.events.shards import EventStore
+
+    events_dir = cfg.events_dir or meta.get("events_dir", "")
+    if not events_dir:
+        raise CalibrationError(f"{cfg.decoder_dir}: no events_dir in its metadata; set events_dir=")
+    store = EventStore(events_dir)
+    fps = float(store.manifest.get("fps", cfg.fps))
+    H, d = int(store.manifest.get("chunk_size") or 0), int(store.manifest.get("delay_steps") or 0)
+    if H <= 0 or d <= 0:
+        raise CalibrationError(f"{events_dir}/manifest.json: fields 'chunk_size' and 'delay_steps' missing; "
+                               "rebuild the events with `eventvla build-events`")
+    return store, events_dir, fps, H, d
+
+
+def _check_featdist_cameras(cfg: CalibrateConfig, store, events_dir: str) -> None:
+    if not (cfg.featdist.enabled and cfg.featdist.cameras):
+        return
+    from eventvla.events.featdist import camera_subsets, choose_cameras
+
+    try:
+        choose_cameras({}, list(cfg.featdist.cameras), camera_subsets(store.cameras))
+    except ValueError as err:
+        raise CalibrationError(f"{err} (cameras of {events_dir}: {list(store.cameras)})") from err
+
+
+def _thresholds_doc(cfg: CalibrateConfig, entries: dict, warnings: list[str], sims: dict, fd_entries: dict,
+                    fd_sims: dict, dcfg, meta: dict, events_dir: str, H: int, d: int, fps: float) -> dict[str, Any]:
+    """``thresholds.json``: the per-task thresholds with what they were calibrated with, and provenance."""
+    import datetime
+
+    from eventvla.events.decoder import WEIGHTS_FILE
+    from eventvla.provenance import git_commit, sha256_file, versions
+
+    decoder_dir = Path(cfg.decoder_dir)
+    return {"percentile": cfg.percentile, "percentile_method": PERCENTILE_METHOD, "consecutive": cfg.consecutive,
+            "score_units": "Algorithm 1 event score (prefix MSE, policy-normalised action space)",
+            "estimator_every_steps": cfg.estimator_every, "chunk_size": H, "delay_steps": d, "fps": fps,
+            "tasks": entries, "warnings": warnings,
+            "trigger_simulation": {t: s["summary"] for t, s in sims.items()},
+            "featdist": None if not cfg.featdist.enabled else {
+                "score": "RMS feature difference (anchor vs current) over the task's cameras (eventvla.events.featdist)",
+                "selection": "cameras by AUROC on the decoder's training episodes; held-out AUROC on its validation "
+                             f"episodes; threshold the P{cfg.percentile:g} of static held-out scores",
+                "tasks": fd_entries, "trigger_simulation": {t: s["summary"] for t, s in fd_sims.items()}},
+            "decoder": {"dir": str(decoder_dir.resolve()), "weights_sha256": sha256_file(decoder_dir / WEIGHTS_FILE),
+                        "steps": meta.get("steps"), "score_scale": dcfg.score_scale},
+            "events": {"dir": str(Path(events_dir).resolve()),
+                       "manifest_sha256": sha256_file(Path(events_dir) / "manifest.json")},
+            "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "versions": versions(), "git": git_commit()}
 
 
 def _calibrate_featdist(store, task: str, static: dict[str, np.ndarray], static_eps: list[int], dyn_eps: list[int],

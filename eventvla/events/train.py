@@ -340,18 +340,31 @@ def featdist_metrics(store, pairs: dict[str, np.ndarray], positives: np.ndarray,
 
 
 # ------------------------------------------------------------------------------------------ stage
-def _prepare_output(out: Path, cfg: TrainDecoderConfig) -> None:
-    """Refuses to mix runs: a resumable run must have been started with the same config."""
-    import shutil
+def _prepare_output(out: Path, cfg: TrainDecoderConfig) -> str:
+    """The answer to what ``output_dir`` holds (:func:`eventvla.stage.answer`): "done", "resume" or "new"
+    (recorded); a resumable run must have been started with the same config.
 
+    Raises:
+        DecoderError: exit 2, another run's output (or a finished one of other ``steps``); a partial run
+            with ``resume=false``.
+    """
+    from eventvla import stage
     from eventvla.config import to_dict
-    from eventvla.training import ensure_same_run
+    from eventvla.errors import EXIT_USAGE
+    from eventvla.io import is_done
 
-    if cfg.overwrite and out.exists():
-        shutil.rmtree(out)
-    ensure_same_run(out, to_dict(cfg), ignore=RESUMABLE_FIELDS, error=DecoderError)
-    if not cfg.resume and (out / CHECKPOINT).exists():
+    fp = stage.fingerprint(cfg, resumable=RESUMABLE_FIELDS, inputs=("events_dir",))
+    state = stage.answer(out, fp, overwrite=cfg.overwrite, error=DecoderError,
+                         legacy=stage.legacy_record(to_dict(cfg), RESUMABLE_FIELDS))
+    if state == "done" and json.loads((out / "metrics.json").read_text()).get("step") != cfg.steps:
+        done_at = json.loads((out / "metrics.json").read_text()).get("step")
+        raise DecoderError(f"{out}: finished at step {done_at}, this run asks for steps={cfg.steps}; pass "
+                           "overwrite=true to train again there", exit_code=EXIT_USAGE)
+    if state == "new":
+        stage.record(out, fp)
+    if not cfg.resume and (out / CHECKPOINT).exists() and not is_done(out):
         raise DecoderError(f"{out}: holds a partial run and resume=false; pass overwrite=true")
+    return state
 
 
 def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
@@ -371,20 +384,14 @@ def train_decoder(cfg: TrainDecoderConfig) -> dict[str, Any]:
     from eventvla.config import save_resolved, to_dict
     from eventvla.events.decoder import EventDecoder, save_decoder
     from eventvla.events.shards import EventStore
-    from eventvla.io import atomic_dir, atomic_write_json, atomic_write_text, is_done, mark_done
+    from eventvla.io import atomic_dir, atomic_write_json, atomic_write_text, mark_done
     from eventvla.provenance import git_commit, sha256_file, versions
     from eventvla.tracking import start_tracking
     from eventvla.training import STATE_JSON, load_training_state, save_training_state, warmup_cosine
 
     out = Path(cfg.output_dir)
-    _prepare_output(out, cfg)
-    if is_done(out):
-        done = json.loads((out / "metrics.json").read_text())
-        if done.get("step") != cfg.steps:
-            raise DecoderError(f"{out}: finished at step {done.get('step')}, this run asks for steps={cfg.steps}; "
-                               "pass overwrite=true to train again")
-        log.info("%s: already complete, skipping", out)
-        return done
+    if _prepare_output(out, cfg) == "done":
+        return json.loads((out / "metrics.json").read_text())
     torch.set_num_threads(cfg.threads)
     store = EventStore(cfg.events_dir)
     fps = float(store.manifest.get("fps", cfg.fps))

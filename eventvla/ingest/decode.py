@@ -207,41 +207,8 @@ def _stamps(path, i, topic, msgs, reorder_s: float) -> tuple[np.ndarray, np.ndar
 def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> list[Episode]:
     """One log episode -> its LeRobot episodes (several when ``on_gap=split`` cuts it at gaps)."""
     tm = cfg.topic_map
-    info = {**info, **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
-                                         ("condition", cfg.condition)) if v}}
-    if tm.episode.info_topic and tm.episode.info_topic != tm.episode.marker_topic:
-        for m in window.get(tm.episode.info_topic, [])[:1]:
-            info = {**info, **{k: str(v) for k, v in M.json_string(m.msg, m.msgtype).items()},
-                    **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
-                                         ("condition", cfg.condition)) if v}}
-    if not info.get("task") and info.get("instruction"):
-        info["task"] = task_from_instruction(info["instruction"])
-    for key in ("instruction", "condition"):
-        if not info.get(key):
-            raise LogError(str(path), f"no {key} for the episode: give it in the log ({tm.episode.info_topic or 'info topic'}"
-                           f", metadata {tm.episode.metadata_name or '-'}), the file name pattern or {key}=...", i)
-    if info["condition"] not in CONDITIONS:
-        raise LogError(str(path), f"condition {info['condition']!r}, expected one of {CONDITIONS}", i)
-
-    stamps, stamps_ns, samples, zero_stamps, reordered = {}, {}, {}, {}, {}
-    for name, topic in streams.items():
-        msgs = window.get(topic, [])
-        if not msgs:
-            raise LogError(str(path), f"missing topic {topic}: no messages in this episode", i)
-        stamps_ns[name], order, zero_stamps[name], reordered[name] = _stamps(path, i, topic, msgs, tm.stamp_reorder_s)
-        stamps[name] = stamps_ns[name] * 1e-9  # float seconds for the grid; the columns use the exact ns
-        msgs = [msgs[j] for j in order]
-        if name in tm.cameras:
-            first = _image_signature(path, i, topic, 0, msgs[0])
-            for j, m in enumerate(msgs):
-                sig = _image_signature(path, i, topic, j, m)
-                if sig != first:
-                    raise LogError(str(path), f"topic {topic}: image encoding/shape changed mid-log at message "
-                                   f"{j}: {first[1:]} -> {sig[1:]}", i)
-            samples[name] = msgs
-        else:
-            spec = vector_streams(tm)[name]
-            samples[name] = _vectors(path, i, topic, spec, msgs, names_out, name)
+    info = _episode_info(path, i, cfg, window, info)
+    stamps, stamps_ns, samples, zero_stamps, reordered = _read_streams(path, i, tm, streams, window, names_out)
 
     grid = make_grid(stamps, tm.fps, tm.grid_phase)
     if len(grid) == 0:
@@ -268,12 +235,7 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
     # each is assigned to the piece holding that frame.
     kept = np.concatenate([np.arange(a, b) for a, b in spans])
     starts = np.cumsum([0] + [b - a for a, b in spans])
-    event_at = {}
-    for ename, espec in _event_specs(tm, info).items():
-        msgs = window.get(espec.topic, [])
-        times = np.array([M.header_stamp_s(m.msg) or m.log_time_ns * 1e-9 for m in msgs])
-        kinds = [str(M.json_string(m.msg, m.msgtype).get(espec.kind_field, "")) for m in msgs]
-        event_at[ename] = (event_frames(times, grid[kept]) if len(msgs) else np.zeros(0, int), kinds)
+    event_at = _event_frames(tm, info, window, grid[kept])
 
     pieces, prev_end = [], 0
     for p_index, (a, b) in enumerate(spans):
@@ -319,6 +281,65 @@ def _episodes(path, i, cfg: ImportConfig, streams, window, info, names_out) -> l
         pieces.append(Episode(str(path), i, info["task"], info["instruction"], info["condition"], frames, events,
                               summary))
     return pieces
+
+
+def _event_frames(tm, info: dict, window, kept_grid: np.ndarray) -> dict[str, tuple[np.ndarray, list[str]]]:
+    """Per event stream: the kept frame each event goes to (the first at or after it; -1 after the last)
+    and each event's kind."""
+    event_at = {}
+    for ename, espec in _event_specs(tm, info).items():
+        msgs = window.get(espec.topic, [])
+        times = np.array([M.header_stamp_s(m.msg) or m.log_time_ns * 1e-9 for m in msgs])
+        kinds = [str(M.json_string(m.msg, m.msgtype).get(espec.kind_field, "")) for m in msgs]
+        event_at[ename] = (event_frames(times, kept_grid) if len(msgs) else np.zeros(0, int), kinds)
+    return event_at
+
+
+def _episode_info(path, i, cfg: ImportConfig, window, info: dict) -> dict:
+    """The episode's task, instruction and condition: the config's, else the info topic's, else the file
+    name's or metadata's (``info``); the task from the instruction when none is named."""
+    tm = cfg.topic_map
+    info = {**info, **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
+                                         ("condition", cfg.condition)) if v}}
+    if tm.episode.info_topic and tm.episode.info_topic != tm.episode.marker_topic:
+        for m in window.get(tm.episode.info_topic, [])[:1]:
+            info = {**info, **{k: str(v) for k, v in M.json_string(m.msg, m.msgtype).items()},
+                    **{k: v for k, v in (("task", cfg.task), ("instruction", cfg.instruction),
+                                         ("condition", cfg.condition)) if v}}
+    if not info.get("task") and info.get("instruction"):
+        info["task"] = task_from_instruction(info["instruction"])
+    for key in ("instruction", "condition"):
+        if not info.get(key):
+            raise LogError(str(path), f"no {key} for the episode: give it in the log ({tm.episode.info_topic or 'info topic'}"
+                           f", metadata {tm.episode.metadata_name or '-'}), the file name pattern or {key}=...", i)
+    if info["condition"] not in CONDITIONS:
+        raise LogError(str(path), f"condition {info['condition']!r}, expected one of {CONDITIONS}", i)
+    return info
+
+
+def _read_streams(path, i, tm, streams, window, names_out):
+    """Each stream's messages of the episode in stamp order: stamps (s and ns), the samples (camera
+    messages, or the vectors), and per stream the zero-stamp fallbacks and reordered messages."""
+    stamps, stamps_ns, samples, zero_stamps, reordered = {}, {}, {}, {}, {}
+    for name, topic in streams.items():
+        msgs = window.get(topic, [])
+        if not msgs:
+            raise LogError(str(path), f"missing topic {topic}: no messages in this episode", i)
+        stamps_ns[name], order, zero_stamps[name], reordered[name] = _stamps(path, i, topic, msgs, tm.stamp_reorder_s)
+        stamps[name] = stamps_ns[name] * 1e-9  # float seconds for the grid; the columns use the exact ns
+        msgs = [msgs[j] for j in order]
+        if name in tm.cameras:
+            first = _image_signature(path, i, topic, 0, msgs[0])
+            for j, m in enumerate(msgs):
+                sig = _image_signature(path, i, topic, j, m)
+                if sig != first:
+                    raise LogError(str(path), f"topic {topic}: image encoding/shape changed mid-log at message "
+                                   f"{j}: {first[1:]} -> {sig[1:]}", i)
+            samples[name] = msgs
+        else:
+            spec = vector_streams(tm)[name]
+            samples[name] = _vectors(path, i, topic, spec, msgs, names_out, name)
+    return stamps, stamps_ns, samples, zero_stamps, reordered
 
 
 def _spans(path, i, cfg: ImportConfig, grid, ok: dict[str, np.ndarray], ok_all) -> list[tuple[int, int]]:

@@ -29,6 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from eventvla import stage
 from eventvla.errors import InputError, OutputExistsError, UsageError
 from eventvla.ingest.config import ON_GAP, ON_MISSING, START_METHODS, STATE_AT, ImportConfig
 from eventvla.ingest.readers import find_logs
@@ -75,25 +76,26 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
         raise UsageError("no input logs: give PATH... (files or folders)")
     rank, world = rank_and_world(cfg)
     out = Path(cfg.output_dir)
-    if world > 1:
-        if is_done(out) and not cfg.overwrite and not cfg.dry_run:
-            raise OutputExistsError(f"{out} already holds a finished dataset (pass overwrite=true to replace it)")
-        return _import_rank(cfg, find_logs(cfg.inputs), rank, world)
-    _remove_stale_tmp(out)
-    if out.exists() and not cfg.overwrite and not cfg.dry_run:
-        raise OutputExistsError(f"{out} already exists (pass overwrite=true to replace it)")
     logs = find_logs(cfg.inputs)  # LogError (an InputError) names a missing or unreadable input
     if cfg.dry_run:
-        return _dry_run(out, logs, cfg)
+        return _dry_run(rank_dir(out, rank) if world > 1 else out, split_logs(logs, world)[rank], cfg)
+    fp = _fingerprint(cfg, logs)
+    if world == 1:
+        _remove_stale_tmp(out)
+    if stage.answer(out, fp, overwrite=cfg.overwrite, error=OutputExistsError, atomic=True,
+                    finished=is_done(out)) == "done":
+        return ImportReport.from_dict(json.loads((out / SUMMARY_FILE).read_text()))
+    if world > 1:
+        return _import_rank(cfg, logs, rank, world, fp)
     from eventvla.config import to_dict, to_yaml
     from eventvla.io import atomic_dir
 
-    with atomic_dir(out, overwrite=cfg.overwrite) as tmp, _progress(len(logs)) as bar, _scratch(out) as scratch:
+    with atomic_dir(out, overwrite=True) as tmp, _progress(len(logs)) as bar, _scratch(out) as scratch:
         tmp.rmdir()  # LeRobot creates its root itself; the name stays reserved for atomic_dir's rename
         part = build_dataset(tmp, logs, cfg, scratch, on_log=bar.update)
         _require_episodes(part, len(logs))
         part.report.output_dir = str(out)
-        _finish(tmp, part, to_dict(cfg), to_yaml(cfg))
+        _finish(tmp, part, to_dict(cfg), to_yaml(cfg), fp)
     return part.report
 
 
@@ -140,8 +142,10 @@ def _require_episodes(part: Part, n_logs: int) -> None:
                          + "; ".join(f"{s['source']}: {s['reason']}" for s in part.report.skipped))
 
 
-def _finish(root: Path, part: Part, config: dict[str, Any], config_yaml: str, **summary_extra: Any) -> None:
-    """The eventvla files beside LeRobot's: sidecar, resolved config, summary, and ``_SUCCESS`` last."""
+def _finish(root: Path, part: Part, config: dict[str, Any], config_yaml: str, fp: dict[str, Any],
+            **summary_extra: Any) -> None:
+    """The eventvla files beside LeRobot's: sidecar, resolved config, summary, the run record
+    (``run_config.json``) and ``_SUCCESS`` last."""
     from eventvla.episodes import write_episode_infos
     from eventvla.io import atomic_write_json, atomic_write_text, mark_done
     from eventvla.provenance import git_commit, versions
@@ -151,6 +155,7 @@ def _finish(root: Path, part: Part, config: dict[str, Any], config_yaml: str, **
     atomic_write_text(root / CONFIG_FILE, config_yaml)
     summary = {**report.to_dict(), "config": config, "versions": versions(), "git": git_commit(), **summary_extra}
     atomic_write_json(root / SUMMARY_FILE, summary)
+    stage.record(root, fp)
     mark_done(root, {"episodes": report.episodes, "frames": report.frames, "exit_code": report.exit_code})
 
 
@@ -177,29 +182,21 @@ def _scratch(beside: Path) -> Iterator[Path]:
 
 
 # ---------------------------------------------------------------------------- ranks
-def _fingerprint(cfg: ImportConfig, logs: list[Path], world: int) -> dict[str, Any]:
-    """What every rank of one import must share: the config (less where the work runs), the full log
-    list with sizes (the share of each rank is cut from it) and the world size."""
-    from eventvla.config import to_dict
-
-    conf = {k: v for k, v in to_dict(cfg).items() if k not in _RUNTIME_FIELDS}
-    return {"config": conf, "logs": [[str(p), _log_size(p)] for p in logs], "world_size": world}
+def _fingerprint(cfg: ImportConfig, logs: list[Path]) -> dict[str, Any]:
+    """The import (:func:`eventvla.stage.fingerprint`): the config less where the work runs, and the full
+    log list by what each log holds (the share of each rank is cut from it), not by where it sits."""
+    return stage.fingerprint(cfg, resumable=_RUNTIME_FIELDS, outputs=("output_dir", "inputs"),
+                             extra={"logs": [stage.identify(p) for p in logs]})
 
 
-def _log_size(path: Path) -> int:
-    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.is_dir() else path.stat().st_size
-
-
-def _import_rank(cfg: ImportConfig, logs: list[Path], rank: int, world: int) -> ImportReport:
+def _import_rank(cfg: ImportConfig, logs: list[Path], rank: int, world: int, fp: dict[str, Any]) -> ImportReport:
     """Rank ``rank`` of ``world``: its share of ``logs`` into :func:`rank_dir`, skipped when complete."""
     from eventvla.config import to_dict, to_yaml
     from eventvla.io import atomic_dir, atomic_write_json, atomic_write_text, mark_done
 
     share = split_logs(logs, world)[rank]
     target = rank_dir(cfg.output_dir, rank)
-    if cfg.dry_run:
-        return _dry_run(target, share, cfg)
-    fingerprint = _fingerprint(cfg, logs, world)
+    fingerprint = {**fp, "world_size": world}
     if is_done(target) and not cfg.overwrite:
         marker = json.loads((target / RANK_FILE).read_text())
         if marker["fingerprint"] != fingerprint:
@@ -223,13 +220,9 @@ def _import_rank(cfg: ImportConfig, logs: list[Path], rank: int, world: int) -> 
 
 
 def _differences(old: dict[str, Any], new: dict[str, Any]) -> str:
-    diff = [f"config.{k}" for k in sorted(set(old["config"]) | set(new["config"]))
-            if old["config"].get(k) != new["config"].get(k)]
-    if old["logs"] != new["logs"]:
-        diff.append(f"logs ({len(old['logs'])} before, {len(new['logs'])} now, or other files or sizes)")
-    if old["world_size"] != new["world_size"]:
-        diff.append(f"world_size ({old['world_size']} before, {new['world_size']} now)")
-    return ", ".join(diff) or "settings"
+    if old.get("logs") != new.get("logs"):
+        return f"logs ({len(old.get('logs', []))} before, {len(new.get('logs', []))} now, or other contents)"
+    return stage.differences(old, new) or "settings"
 
 
 def aggregate_ranks(cfg: ImportConfig) -> ImportReport:
@@ -268,8 +261,10 @@ def aggregate_ranks(cfg: ImportConfig) -> ImportReport:
         if markers[r]["fingerprint"] != markers[0]["fingerprint"]:
             raise InputError(f"{rank_dir(out, r) / RANK_FILE}: rank {r} imported with other "
                              f"{_differences(markers[0]['fingerprint'], markers[r]['fingerprint'])} than rank 0")
-    if is_done(out) and not cfg.overwrite:
-        raise OutputExistsError(f"{out} already holds a finished dataset (pass overwrite=true to replace it)")
+    fp = {k: v for k, v in markers[0]["fingerprint"].items() if k != "world_size"}
+    if stage.answer(out, fp, overwrite=cfg.overwrite, error=OutputExistsError, atomic=True,
+                    finished=is_done(out)) == "done":
+        return ImportReport.from_dict(json.loads((out / SUMMARY_FILE).read_text()))
     parts = [Part.from_dict(rank_dir(out, r), markers[r]["part"]) for r in range(world)]
     n_logs = len(markers[0]["fingerprint"]["logs"])
     _remove_stale_tmp(out)
@@ -279,7 +274,7 @@ def aggregate_ranks(cfg: ImportConfig) -> ImportReport:
         _require_episodes(merged, n_logs)
         merged.report.output_dir = str(out)
         config_yaml = (rank_dir(out, 0) / CONFIG_FILE).read_text()
-        _finish(tmp, merged, markers[0]["config"], config_yaml, ranks=world)
+        _finish(tmp, merged, markers[0]["config"], config_yaml, fp, ranks=world)
     return merged.report
 
 

@@ -21,16 +21,16 @@ from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from eventvla.errors import EXIT_USAGE, InputError
+from eventvla import stage
+from eventvla.errors import InputError
 from eventvla.keys import ACTION, STATE
 from eventvla.policy.augment import AugmentSettings
 from eventvla.policy.auxiliary import AuxSettings
 from eventvla.policy.variants import ARCHITECTURE_FIELDS, PolicyConfig
+from eventvla.stage import RUN_CONFIG
 from eventvla.tracking import WandbSettings
 from eventvla.training import (
-    RUN_CONFIG,
     STATE_JSON,
-    ensure_same_run,
     load_training_state,
     save_training_state,
     seed_everything,
@@ -47,6 +47,8 @@ class TrainError(InputError):
 #: Keys that may change between the invocations of one run (budgets, bookkeeping, where the work runs).
 RESUMABLE_FIELDS = ("steps", "checkpoint_every", "keep_checkpoints", "log_every", "num_workers", "resume",
                     "max_steps_per_run", "cache_in_memory", "wandb", "overwrite")
+#: Path fields identified by what they hold (a copied dataset or base is the same input).
+INPUT_FIELDS = ("dataset_dir", "init_from", "policy.pretrained_dir", "rehearsal.dataset_dir")
 
 CHECKPOINTS = "checkpoints"
 LAST = "last.json"
@@ -189,12 +191,10 @@ def finetune(cfg: TrainConfig) -> Path:
     """
     import dataclasses
 
-    from eventvla.config import save_resolved, to_dict
+    from eventvla.config import save_resolved
     from eventvla.episodes import read_episode_infos
     from eventvla.io import is_done, mark_done
     from eventvla.policy import adapter
-    from eventvla.training import record_run
-
     if cfg.adapters not in ADAPTERS:
         raise TrainError(f"adapters={cfg.adapters!r}, expected one of {ADAPTERS}")
     if cfg.adapters == "shared":
@@ -207,6 +207,7 @@ def finetune(cfg: TrainConfig) -> Path:
     finished = _answer_finished(cfg, out)
     if finished is not None:
         return finished
+    stage.record(out, _fingerprint(cfg))  # the per-task runs below resume under it
     try:
         tasks = sorted({e.task for e in read_episode_infos(cfg.dataset_dir)})
     except FileNotFoundError as err:
@@ -226,7 +227,6 @@ def finetune(cfg: TrainConfig) -> Path:
     except adapter.PolicyCheckpointError as err:
         raise TrainError(str(err)) from err
     save_resolved(cfg, out)
-    record_run(out, to_dict(cfg), RESUMABLE_FIELDS)  # what a rerun's finished-output answer compares with
     mark_done(out, {"final": "final", "adapters": list(finals), "steps": cfg.steps, "seed": cfg.seed})
     return final
 
@@ -264,29 +264,9 @@ def train(cfg: TrainConfig) -> Path:
         return finished
     if not cfg.resume:
         (out / RUN_CONFIG).unlink(missing_ok=True)  # starting over: the folder's earlier run is not this one
-    if cfg.normalization not in NORMALIZATION:
-        raise TrainError(f"normalization={cfg.normalization!r}, expected one of {NORMALIZATION}")
-    if cfg.normalization == "base" and not cfg.init_from:
-        raise TrainError("normalization=base needs a base checkpoint: set init_from")
-    if cfg.lora.enabled and not (cfg.init_from or cfg.policy.pretrained_dir):
-        raise TrainError("lora.enabled needs a base: set init_from (eventvla checkpoint) or policy.pretrained_dir")
-    if cfg.init_from:  # fail before any heavy work when the base is of another variant
-        try:
-            base_meta = adapter.read_metadata(adapter.resolve_checkpoint(cfg.init_from))
-        except adapter.PolicyCheckpointError as err:
-            raise TrainError(f"init_from={cfg.init_from}: {err}") from err
-        if base_meta["variant"] != cfg.policy.variant:
-            raise TrainError(f"init_from={cfg.init_from}: checkpoint variant is '{base_meta['variant']}', expected "
-                            f"'{cfg.policy.variant}' (policy={cfg.policy.variant}); pick policy={base_meta['variant']}")
-        base_pcfg = base_meta.get("policy_config", {})
-        for name in ARCHITECTURE_FIELDS:
-            ours, theirs = getattr(cfg.policy, name), base_pcfg.get(name, getattr(cfg.policy, name))
-            if ours != theirs:
-                raise TrainError(f"init_from={cfg.init_from}: the base was trained with policy.{name}={theirs}, "
-                                 f"the config says policy.{name}={ours}; the fine-tune keeps the base's "
-                                 f"architecture, so set policy.{name}={theirs} (or train a base with {ours})")
+    _check_settings(cfg)  # before any heavy work
     # recorded after the checks above, so that a refused config leaves nothing that blocks the corrected rerun
-    ensure_same_run(out, to_dict(cfg), ignore=RESUMABLE_FIELDS, error=TrainError)
+    stage.record(out, _fingerprint(cfg))
     accelerator = Accelerator(cpu=cfg.policy.device == "cpu", mixed_precision=cfg.mixed_precision,
                               dataloader_config=DataLoaderConfiguration(use_seedable_sampler=True))
     seed_everything(cfg.seed + accelerator.process_index)
@@ -302,24 +282,7 @@ def train(cfg: TrainConfig) -> Path:
     features = dataset.meta.features
     rehearsal = _open_rehearsal(cfg, features)
 
-    device = str(accelerator.device)
-    try:
-        if cfg.init_from:
-            handle = adapter.load_policy(cfg.init_from, expect_variant=cfg.policy.variant, device=device)
-            _check_base_fits(handle, features, cfg)
-            mismatch = _feature_mismatch(handle, features)
-            if cfg.normalization == "base" and mismatch:
-                raise TrainError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")
-            use_base = cfg.normalization == "base" or (cfg.normalization == "auto" and not mismatch)
-            if not use_base:
-                handle.set_stats(stats)
-            handle.metadata["normalization"] = "base" if use_base else "dataset"
-            handle.metadata["base_checkpoint"] = str(adapter.resolve_checkpoint(cfg.init_from).resolve())
-        else:
-            handle = adapter.build_policy(cfg.policy, features, stats, seed=cfg.seed, device=device)
-            handle.metadata["normalization"] = "dataset"
-    except (adapter.PolicyCheckpointError, ValueError) as err:
-        raise TrainError(str(err)) from err
+    handle = _policy_handle(cfg, features, stats, str(accelerator.device))
     if cfg.lora.enabled:
         handle.attach_lora(cfg.lora.r, cfg.lora.alpha, cfg.lora.dropout,
                            cfg.lora.target_modules or adapter.DEFAULT_LORA_TARGETS)
@@ -358,18 +321,7 @@ def train(cfg: TrainConfig) -> Path:
     if cfg.resume and last is not None:
         step, seen = _load_checkpoint(last, policy, names, optimizer, scheduler, aux)
         _truncate_metrics(out / METRICS, step)
-    run_info = {"dataset_root": str(Path(cfg.dataset_dir).resolve()), "train_episodes": train_eps, "heldout_episodes": heldout, "episodes": cfg.episodes,
-                "episodes_by_task": dict(cfg.episodes_by_task), "balance_tasks": cfg.balance_tasks,
-                "frames": len(dataset), "frames_per_epoch": len(items),
-                "trainable_parameters": sum(p.numel() for p in params),
-                "total_parameters": handle.num_parameters(), "resumed_from_step": step,
-                "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px},
-                "rehearsal": ({"dataset_root": str(Path(cfg.rehearsal.dataset_dir).resolve()),
-                               "frames_per_batch": rehearsal.count, "frames": len(rehearsal.dataset)}
-                              if rehearsal is not None else None),
-                "aux": ({"feature": cfg.aux.feature, "weight": cfg.aux.weight, "names": aux.names,
-                         "head_parameters": sum(p.numel() for p in aux.head.parameters())}
-                        if aux is not None else {"off": aux_off})}
+    run_info = _run_info(cfg, dataset, items, train_eps, heldout, params, handle, step, rehearsal, aux, aux_off)
     tracker = Tracker()
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
@@ -447,33 +399,95 @@ def train(cfg: TrainConfig) -> Path:
     return final
 
 
+def _check_settings(cfg: TrainConfig) -> None:
+    """The settings that can fail before any heavy work: normalisation, LoRA's base, and a base of the
+    config's variant and architecture."""
+    from eventvla.policy import adapter
+
+    if cfg.normalization not in NORMALIZATION:
+        raise TrainError(f"normalization={cfg.normalization!r}, expected one of {NORMALIZATION}")
+    if cfg.normalization == "base" and not cfg.init_from:
+        raise TrainError("normalization=base needs a base checkpoint: set init_from")
+    if cfg.lora.enabled and not (cfg.init_from or cfg.policy.pretrained_dir):
+        raise TrainError("lora.enabled needs a base: set init_from (eventvla checkpoint) or policy.pretrained_dir")
+    if cfg.init_from:  # fail before any heavy work when the base is of another variant
+        try:
+            base_meta = adapter.read_metadata(adapter.resolve_checkpoint(cfg.init_from))
+        except adapter.PolicyCheckpointError as err:
+            raise TrainError(f"init_from={cfg.init_from}: {err}") from err
+        if base_meta["variant"] != cfg.policy.variant:
+            raise TrainError(f"init_from={cfg.init_from}: checkpoint variant is '{base_meta['variant']}', expected "
+                            f"'{cfg.policy.variant}' (policy={cfg.policy.variant}); pick policy={base_meta['variant']}")
+        base_pcfg = base_meta.get("policy_config", {})
+        for name in ARCHITECTURE_FIELDS:
+            ours, theirs = getattr(cfg.policy, name), base_pcfg.get(name, getattr(cfg.policy, name))
+            if ours != theirs:
+                raise TrainError(f"init_from={cfg.init_from}: the base was trained with policy.{name}={theirs}, "
+                                 f"the config says policy.{name}={ours}; the fine-tune keeps the base's "
+                                 f"architecture, so set policy.{name}={theirs} (or train a base with {ours})")
+
+
+def _policy_handle(cfg: TrainConfig, features: dict, stats: dict, device: str):
+    """The policy to train: the base of ``init_from`` (in its normalisation or the dataset's), or a new one."""
+    from eventvla.policy import adapter
+
+    try:
+        if cfg.init_from:
+            handle = adapter.load_policy(cfg.init_from, expect_variant=cfg.policy.variant, device=device)
+            _check_base_fits(handle, features, cfg)
+            mismatch = _feature_mismatch(handle, features)
+            if cfg.normalization == "base" and mismatch:
+                raise TrainError(f"normalization=base: init_from={cfg.init_from} {mismatch}; use normalization=dataset")
+            use_base = cfg.normalization == "base" or (cfg.normalization == "auto" and not mismatch)
+            if not use_base:
+                handle.set_stats(stats)
+            handle.metadata["normalization"] = "base" if use_base else "dataset"
+            handle.metadata["base_checkpoint"] = str(adapter.resolve_checkpoint(cfg.init_from).resolve())
+        else:
+            handle = adapter.build_policy(cfg.policy, features, stats, seed=cfg.seed, device=device)
+            handle.metadata["normalization"] = "dataset"
+    except (adapter.PolicyCheckpointError, ValueError) as err:
+        raise TrainError(str(err)) from err
+    return handle
+
+
+def _run_info(cfg: TrainConfig, dataset, items, train_eps, heldout, params, handle, step: int, rehearsal, aux,
+              aux_off) -> dict:
+    """The training outcome the checkpoint carries (``eventvla.json``, ``training``), less episodes_seen."""
+    return {"dataset_root": str(Path(cfg.dataset_dir).resolve()), "train_episodes": train_eps,
+            "heldout_episodes": heldout, "episodes": cfg.episodes,
+            "episodes_by_task": dict(cfg.episodes_by_task), "balance_tasks": cfg.balance_tasks,
+            "frames": len(dataset), "frames_per_epoch": len(items),
+            "trainable_parameters": sum(p.numel() for p in params),
+            "total_parameters": handle.num_parameters(), "resumed_from_step": step,
+            "normalization": handle.metadata["normalization"], "augment": {"shift_px": cfg.augment.shift_px},
+            "rehearsal": ({"dataset_root": str(Path(cfg.rehearsal.dataset_dir).resolve()),
+                           "frames_per_batch": rehearsal.count, "frames": len(rehearsal.dataset)}
+                          if rehearsal is not None else None),
+            "aux": ({"feature": cfg.aux.feature, "weight": cfg.aux.weight, "names": aux.names,
+                     "head_parameters": sum(p.numel() for p in aux.head.parameters())}
+                    if aux is not None else {"off": aux_off})}
+
+
+def _fingerprint(cfg: TrainConfig) -> dict:
+    """This run (:func:`eventvla.stage.fingerprint`): the config less the resumable fields, the dataset,
+    base and rehearsal corpus by what they hold."""
+    return stage.fingerprint(cfg, resumable=RESUMABLE_FIELDS, inputs=INPUT_FIELDS)
+
+
 def _answer_finished(cfg: TrainConfig, out: Path) -> Path | None:
-    """What ``output_dir`` already holds means for this run: ``final`` when it is this run, finished
-    (nothing is rewritten); None when training should (re)start, after clearing a run away with
-    ``overwrite``.
+    """What ``output_dir`` already holds means for this run (:func:`eventvla.stage.answer`): ``final`` when
+    it is this run, finished (nothing is rewritten); None when training should (re)start or resume.
 
     Raises:
-        TrainError: exit 2, a finished run of another config (without ``overwrite``).
+        TrainError: exit 2, a run of another config (without ``overwrite``).
     """
-    import logging
 
     from eventvla.config import to_dict
-    from eventvla.io import DONE_MARKER, is_done
-    from eventvla.training import config_changes
 
-    if cfg.overwrite:
-        # only a training run folder is cleared: a run's marker, fingerprint, checkpoints or per-task runs
-        if any((out / name).exists() for name in (RUN_CONFIG, DONE_MARKER, CHECKPOINTS, "tasks")):
-            shutil.rmtree(out)
-        return None
-    if not is_done(out):
-        return None
-    changes = config_changes(out, to_dict(cfg), RESUMABLE_FIELDS)
-    if changes:
-        raise TrainError(f"{out}: already complete (_SUCCESS) with another config ({changes}); pass overwrite=true "
-                         "to train again there, or choose another output_dir", exit_code=EXIT_USAGE)
-    logging.getLogger(__name__).info("%s: already complete with this config (_SUCCESS); nothing to do", out)
-    return out / "final"
+    state = stage.answer(out, _fingerprint(cfg), overwrite=cfg.overwrite, error=TrainError,
+                         legacy=stage.legacy_record(to_dict(cfg), RESUMABLE_FIELDS))
+    return out / "final" if state == "done" else None
 
 
 def _open_rehearsal(cfg: TrainConfig, features: dict):

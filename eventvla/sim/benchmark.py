@@ -2,7 +2,9 @@
 
 Each (method, setting, trial) is one closed-loop trial (``eventvla.sim.closed_loop``, run as jobs by ``eventvla.sim.trials``) whose record is
 written atomically to ``trials/<method>/<setting>/trial_<i>.json``; a rerun skips the trials that
-exist (and refuses a folder made with other parameters). Worker processes (spawned, one bundle and
+exist (and refuses, exit 2, trials made with other parameters). A finished folder of the same config
+(``run_config.json``, :mod:`eventvla.stage`) is left as it is; other methods, settings or trial counts
+on it run only their missing trials and rewrite the tables. Worker processes (spawned, one bundle and
 policy load each, one torch thread each) run the missing trials; the aggregation is a pure function
 of the trial files, so the same seeds give the same tables whatever the machine or worker count.
 
@@ -25,6 +27,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import json
+import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -33,8 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from eventvla import stage
 from eventvla.errors import UsageError
-from eventvla.io import rounded
+from eventvla.io import is_done, rounded
 from eventvla.sim.methods import (
     DEFAULT_METHODS,
     DISTRACTOR_SETTINGS,
@@ -48,11 +53,15 @@ from eventvla.sim.trials import (
     TrialJob,
     TrialSettings,
     fingerprint,
+    pending,
     run_jobs,
     success_summary,
 )
 from eventvla.stats import format_rate
 
+log = logging.getLogger(__name__)
+#: Keys that do not change a trial's record: where and how fast the work runs.
+RUNTIME_FIELDS = ("workers", "overwrite", "threads", "batch_trials")
 STAGE_LABELS = {"pick": "Pick", "avoid": "Avoid", "place": "Place", "full": "Full"}
 
 
@@ -346,10 +355,16 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     if cfg.horizon_setting not in SETTINGS:
         raise UsageError(f"config key 'horizon_setting': {cfg.horizon_setting!r}, expected one of {list(SETTINGS)}")
     out = Path(cfg.output_dir)
+    fp = stage.fingerprint(cfg, resumable=RUNTIME_FIELDS, inputs=("bundle_dir", "policy_dir"),
+                           outputs=("output_dir", "run_dir"))
+    if not cfg.overwrite and is_done(out) and stage.changes(out, fp) == "":
+        log.info("%s: already complete with this config (%s); nothing to do", out, stage.RUN_CONFIG)
+        return json.loads((out / "results.json").read_text())
+    jobs = list(_jobs(cfg))
+    pending(cfg, out, jobs, fingerprint(cfg))  # trials of other parameters: refused before anything is touched
     out.mkdir(parents=True, exist_ok=True)
     (out / "_SUCCESS").unlink(missing_ok=True)  # complete again only once this run's outputs are written
     start = time.perf_counter()
-    jobs = list(_jobs(cfg))
     records = run_jobs(cfg, out, jobs, workers=cfg.workers)
     wall_s = time.perf_counter() - start
     by_cell = _by_cell(records)
@@ -378,6 +393,7 @@ def benchmark(cfg: BenchmarkConfig) -> dict[str, Any]:
     if horizon:
         figures.execution_horizon(horizon, out / "figures" / "execution_horizon.png", chunk_source=cfg.chunk_source)
     save_resolved(cfg, out)
+    stage.record(out, fp)
     sim_s = sum(r["sim_time_s"] for r in records)
     atomic_write_json(out / "run_info.json", {"wall_s": wall_s, "trials_total": len(records),
                                               "sim_time_s": sim_s, "workers": cfg.workers})

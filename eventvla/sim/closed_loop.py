@@ -204,12 +204,11 @@ class Replayer:
         """
         from contextlib import ExitStack
 
-        from eventvla.runtime.api import BatchedPolicy, BundleEstimator, Controller
+        from eventvla.runtime.api import Controller
         from eventvla.runtime.clock import SimClock
         from eventvla.runtime.latency import ESTIMATOR_STREAM, LatencyConfig, LatencyModel
         from eventvla.runtime.loop import run_episodes
-        from eventvla.runtime.schedulers import build_scheduler
-        from eventvla.sim.expert import ORACLE_THRESHOLD, ExpertChunks, PerturbationOracle
+        from eventvla.sim.expert import ORACLE_THRESHOLD, PerturbationOracle
         from eventvla.sim.video import write_trial_video
         from eventvla.sim.world import WorldConfig
 
@@ -223,15 +222,7 @@ class Replayer:
         latency = latency or LatencyConfig()
         estimator_latency = estimator_latency or LatencyConfig()
         models, estimator_models = [], []
-        batcher = None
-        # one estimator for every trial of the group (its scores batch; eventvla.runtime.loop.score_all)
-        bundle_estimator = BundleEstimator(self.bundle, trigger=trigger, task=task) \
-            if sched.name == "event" and not oracle else None
-        if self.chunk_source == "policy":
-            probe = build_scheduler(sched, threshold=0.0 if sched.name == "event" else None)
-            handle = self.policy.rtc(enabled=True, execution_horizon=probe.execution_horizon) if probe.guided \
-                else self.policy
-            batcher = BatchedPolicy(handle, task)
+        bundle_estimator, batcher = self._group_sources(sched, task, oracle, trigger)
         with ExitStack() as stack:
             worlds, envs, controllers, frames, hooks = [], [], [], [], []
             for trial, video_path in zip(trials, video_paths, strict=True):
@@ -240,16 +231,9 @@ class Replayer:
                                    seed=trial_seed, time_limit_s=time_limit_s,
                                    distractors=setting in DISTRACTOR_SETTINGS)
                 world = self._world(len(worlds), wcfg)
-                env = AsRecorded(world, self.image_size) if self.render_size else world
                 # (the oracle's anchor is the request's time: it declares anchor_from_policy = False)
                 estimator = PerturbationOracle(world) if oracle else bundle_estimator
-                if batcher is not None:
-                    policy: Any = batcher.policy_fn(trial_seed)
-                else:
-                    expert = ExpertChunks(world, sched.horizon, seed=trial_seed)
-                    env, policy = expert.watch(env), expert
-                    if bundle_estimator is not None and not oracle:
-                        policy = _with_anchor(expert, bundle_estimator)
+                env, policy = self._trial_policy(world, sched, trial_seed, batcher, bundle_estimator)
                 models.append(LatencyModel(latency, seed=trial_seed))
                 estimator_models.append(None if estimator_latency.is_fixed else
                                         LatencyModel(estimator_latency, seed=trial_seed, stream=ESTIMATOR_STREAM))
@@ -263,23 +247,48 @@ class Replayer:
                              (lambda _t, obs, _a, into=trial_frames: into.append(obs.images["front"])))
                 worlds.append(world), envs.append(env), controllers.append(ctl), frames.append(trial_frames)
             results = run_episodes(envs, [c.runtime for c in controllers], max_steps, on_step=hooks)
-            outcomes = [{"stages": w.stages(), "stage_times": w.stage_times(),
-                         "perturbations": [p.to_json() for p in w.perturbations],
-                         "distractors": [p.to_json() for p in w.distractors], "done": bool(w.done),
-                         "contact": bool(w.obstacle_contact), "sim_t": w.t} for w in worlds]
+            outcomes = [_outcome(w) for w in worlds]
         out = []
         for trial, ctl, result, outcome, trial_frames, path, model, est_model in zip(
                 trials, controllers, results, outcomes, frames, video_paths, models, estimator_models, strict=True):
             record = self._record(method, setting, trial, seed, time_limit_s, sched, ctl, result, outcome,
                                   "perturbation_oracle" if oracle else f"bundle:{trigger}")
-            if not latency.is_fixed:  # (absent for the fixed latency: the records of before stay byte-identical)
-                record["latency"] = {**dataclasses.asdict(latency), "sampled": list(model.sampled)}
-            if est_model is not None:
-                record["estimator_latency"] = {**dataclasses.asdict(estimator_latency), "sampled": list(est_model.sampled)}
+            _record_latencies(record, latency, model, estimator_latency, est_model)
             if path is not None and trial_frames:
                 write_trial_video(path, trial_frames, record, video or VideoOptions(enabled=True))
             out.append(record)
         return out
+
+    def _group_sources(self, sched, task: str, oracle: bool, trigger: str):
+        """What answers a group's requests: the bundle estimator shared by its trials (its scores batch;
+        ``eventvla.runtime.loop.score_all``; None for the oracle and the fixed schedules) and, for policy
+        chunks, the batched policy (RTC-guided where the schedule is)."""
+        from eventvla.runtime.api import BatchedPolicy, BundleEstimator
+        from eventvla.runtime.schedulers import build_scheduler
+
+        bundle_estimator = BundleEstimator(self.bundle, trigger=trigger, task=task) \
+            if sched.name == "event" and not oracle else None
+        batcher = None
+        if self.chunk_source == "policy":
+            probe = build_scheduler(sched, threshold=0.0 if sched.name == "event" else None)
+            handle = self.policy.rtc(enabled=True, execution_horizon=probe.execution_horizon) if probe.guided \
+                else self.policy
+            batcher = BatchedPolicy(handle, task)
+        return bundle_estimator, batcher
+
+    def _trial_policy(self, world, sched, trial_seed: int, batcher, bundle_estimator):
+        """A trial's observation source and chunk source: the batched policy's seeded stream, or the scripted
+        expert watching the world (anchored on the bundle's encoder when an estimator reads its features)."""
+        from eventvla.sim.expert import ExpertChunks
+
+        env = AsRecorded(world, self.image_size) if self.render_size else world
+        if batcher is not None:
+            return env, batcher.policy_fn(trial_seed)
+        expert = ExpertChunks(world, sched.horizon, seed=trial_seed)
+        env, policy = expert.watch(env), expert
+        if bundle_estimator is not None:
+            policy = _with_anchor(expert, bundle_estimator)
+        return env, policy
 
     def _world(self, index: int, cfg: Any) -> Any:
         """The ``index``-th pooled world of ``cfg``'s image size and distractors, configured for ``cfg`` (reset
@@ -337,6 +346,23 @@ class Replayer:
             "actions": result.actions,
         }
         return rounded(record)
+
+
+def _outcome(world) -> dict[str, Any]:
+    """What a trial's world ended with (its record's outcome fields)."""
+    return {"stages": world.stages(), "stage_times": world.stage_times(),
+            "perturbations": [p.to_json() for p in world.perturbations],
+            "distractors": [p.to_json() for p in world.distractors], "done": bool(world.done),
+            "contact": bool(world.obstacle_contact), "sim_t": world.t}
+
+
+def _record_latencies(record: dict, latency, model, estimator_latency, est_model) -> None:
+    """The sampled delays into a trial's record (absent for the fixed latency: the records of before stay
+    byte-identical)."""
+    if not latency.is_fixed:
+        record["latency"] = {**dataclasses.asdict(latency), "sampled": list(model.sampled)}
+    if est_model is not None:
+        record["estimator_latency"] = {**dataclasses.asdict(estimator_latency), "sampled": list(est_model.sampled)}
 
 
 def _with_anchor(policy_fn: Any, estimator: Any) -> Any:

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from eventvla.errors import EXIT_USAGE
 from eventvla.io import rounded
 from eventvla.runtime.latency import LatencyConfig
 from eventvla.sim.closed_loop import Replayer, ReplayError, VideoOptions
@@ -127,10 +128,15 @@ def bundle_meta(cfg: TrialSettings) -> dict:
         raise ReplayError(f"{meta_path}: cannot read the bundle ({err}); write one with `eventvla export`") from err
 
 
-def fingerprint(cfg: TrialSettings) -> str:
-    """What fixes a trial besides its (method, setting, trial): the bundle's files, the policy, the seed,
-    the time limit, the delay, the render size and the noise scale (read from bundle.json, no model load)."""
-    doc = {"bundle": bundle_meta(cfg).get("files_sha256"), "policy": str(Path(cfg.policy_dir).resolve()),
+def fingerprint(cfg: TrialSettings, legacy: bool = False) -> str:
+    """What fixes a trial besides its (method, setting, trial): the bundle's files, the policy (by what its
+    folder holds, :func:`eventvla.stage.identify`), the seed, the time limit, the delay, the render size
+    and the noise scale (read from bundle.json, no model load). ``legacy``: the digest of trials written
+    before the policy was identified by content (by its resolved path), which still resume."""
+    from eventvla.stage import identify
+
+    policy = str(Path(cfg.policy_dir).resolve()) if legacy else identify(cfg.policy_dir)
+    doc = {"bundle": bundle_meta(cfg).get("files_sha256"), "policy": policy,
            "seed": cfg.seed, "time_limit_s": float(cfg.time_limit_s), "delay_steps": cfg.delay_steps,
            "render_size": cfg.render_size}
     if cfg.chunk_source != "policy":  # (absent for the policy: folders written before the key still resume)
@@ -161,7 +167,7 @@ def _check_thresholds(cfg: TrialSettings, jobs: list[TrialJob]) -> None:
 
 def pending(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: str) -> list[TrialJob]:
     """The jobs without a trial file (all with ``overwrite``); a file of other settings is an error."""
-    todo = []
+    todo, legacy_digest = [], fingerprint(cfg, legacy=True)
     for job in jobs:
         path = trial_path(out_dir / "trials", job.method, job.setting, job.trial)
         if cfg.overwrite or not path.is_file():
@@ -172,10 +178,11 @@ def pending(cfg: TrialSettings, out_dir: Path, jobs: list[TrialJob], digest: str
         except ValueError:
             todo.append(job)  # a torn file cannot exist (atomic writes), but a hand-edited one can
             continue
-        if found != digest:
+        if found != digest and found != legacy_digest:
             raise ReplayError(f"{path}: made with other parameters (bundle, policy, chunk_source, seed, time_limit_s, "
-                              f"delay_steps, render_size, noise_scale or latency; fingerprint {found} != {digest}); use another output_dir "
-                              "or overwrite=true")
+                              f"delay_steps, render_size, noise_scale or latency; fingerprint {found} != {digest}); "
+                              "pass overwrite=true to run them again there, or choose another output_dir",
+                              exit_code=EXIT_USAGE)
     return todo
 
 

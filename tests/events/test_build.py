@@ -27,7 +27,7 @@ def tiny_checkpoint(tmp_path_factory):
 
 
 def _cfg(dataset, checkpoint, out, **kw):
-    base = dict(dataset_dir=str(dataset), repo_id="local/events_test", checkpoint=str(checkpoint),
+    base = dict(dataset_dir=str(dataset), repo_id="local/events_test", policy_dir=str(checkpoint),
                 output_dir=str(out), delay_steps=D, batch_size=4, episodes_per_group=1, seed=5)
     return BuildEventsConfig(**{**base, **kw})
 

@@ -113,7 +113,7 @@ def trained(tmp_path_factory):
 
 def test_calibrate_writes_thresholds_report_and_simulation(trained, tmp_path):
     cfg = CalibrateConfig(decoder_dir=str(trained / "decoder"), output_dir=str(tmp_path / "cal"),
-                          thresholds_path=str(tmp_path / "thresholds.json"))
+                          thresholds=str(tmp_path / "thresholds.json"))
     doc = calibrate(cfg)
     assert load_thresholds(tmp_path / "thresholds.json") == json.loads(json.dumps(doc))
     assert (doc["percentile"], doc["consecutive"], doc["chunk_size"], doc["delay_steps"]) == (90.0, 2, fx.H, fx.D)
@@ -155,12 +155,12 @@ def test_calibrate_writes_thresholds_report_and_simulation(trained, tmp_path):
     assert set(meta["metrics"]["featdist"]["per_task"]["pick_place"]) == {"front", "wrist", "all"}
     # fixed cameras are taken as given; an unknown one is named
     fixed = calibrate(CalibrateConfig(decoder_dir=str(trained / "decoder"), output_dir=str(tmp_path / "cal2"),
-                                      thresholds_path=str(tmp_path / "t2.json"),
+                                      thresholds=str(tmp_path / "t2.json"),
                                       featdist=FeatDistOptions(cameras=["observation.images.wrist"])))
     assert fixed["featdist"]["tasks"]["pick_place"]["camera_indices"] == [1]
     with pytest.raises(CalibrationError, match="featdist.cameras"):
         calibrate(CalibrateConfig(decoder_dir=str(trained / "decoder"), output_dir=str(tmp_path / "cal3"),
-                                  thresholds_path=str(tmp_path / "t3.json"), featdist=FeatDistOptions(cameras=["top"])))
+                                  thresholds=str(tmp_path / "t3.json"), featdist=FeatDistOptions(cameras=["top"])))
 
 
 def test_cli_fails_clearly_on_a_task_without_static_episodes(tmp_path):

@@ -90,7 +90,7 @@ def test_lerobot_edit_dataset_delete_episodes_keeps_the_condition_and_build_even
 
     checkpoint = make_policy(tmp_path / "policy", edited, chunk_size=12)
     manifest = build_events(BuildEventsConfig(dataset_dir=str(edited), repo_id="eventvla/edited",
-                                              checkpoint=str(checkpoint), output_dir=str(tmp_path / "events"),
+                                              policy_dir=str(checkpoint), output_dir=str(tmp_path / "events"),
                                               delay_steps=3, batch_size=8, episodes_per_group=1, seed=1))
     store = EventStore(tmp_path / "events")
     assert manifest["num_episodes"] == 2 and store.num_pairs > 0

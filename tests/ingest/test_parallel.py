@@ -220,7 +220,7 @@ def test_aggregate_names_a_missing_rank(sim_inputs, cfg_for, tmp_path, monkeypat
 def test_a_rank_rerun_with_other_options_is_refused(sim_inputs, cfg_for, tmp_path, monkeypatch):
     out = tmp_path / "ranked"
     run_rank(cfg_for, sim_inputs[:2], out, 0, 2, monkeypatch)
-    with pytest.raises(OutputExistsError, match=r"rank.json.*config.min_frames"):
+    with pytest.raises(OutputExistsError, match=r"rank.json.*min_frames: \(default\) -> 5"):
         run_rank(cfg_for, sim_inputs[:2], out, 0, 2, monkeypatch, "min_frames=5")
 
 

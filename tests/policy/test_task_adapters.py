@@ -126,7 +126,7 @@ def test_build_events_labels_each_episode_with_its_tasks_adapter(two_tasks, tmp_
 
     def scores(checkpoint, name, episodes):
         out = tmp_path / name
-        build_events(BuildEventsConfig(dataset_dir=str(two_tasks["root"]), checkpoint=str(checkpoint), output_dir=str(out),
+        build_events(BuildEventsConfig(dataset_dir=str(two_tasks["root"]), policy_dir=str(checkpoint), output_dir=str(out),
                                        delay_steps=5, batch_size=8, episodes=episodes, seed=5, label_dims=["x", "y"]))
         t = EventStore(out).pairs()
         t = t.take(pc.sort_indices(t, [("episode_index", "ascending"), ("anchor_frame", "ascending"), ("k", "ascending")]))
