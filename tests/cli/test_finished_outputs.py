@@ -13,9 +13,9 @@ from eventvla.cli import app
 
 #: pipeline stage -> (its output folder under the run or the base cache, an override of another config)
 STAGES = {
-    "base-import": ("dataset", "fps=15"),
+    "base-import": ("dataset", "topic_map.fps=15"),
     "train-base": ("train", "seed=7"),
-    "import": ("dataset", "fps=15"),
+    "import": ("dataset", "topic_map.fps=15"),
     "finetune": ("finetune", "seed=7"),
     "build-events": ("events", "seed=7"),
     "train-decoder": ("decoder", "seed=7"),

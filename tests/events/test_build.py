@@ -156,7 +156,7 @@ def test_two_ranks_then_aggregate_equal_one_rank(reference, tiny_dataset, tiny_c
     assert second["world_size"] == 2  # the last rank aggregated
     # one fingerprint file, which the aggregation reads the world size back from
     fingerprint = json.loads((target / "run_config.json").read_text())
-    assert fingerprint["world_size"] == 2 and len(fingerprint["checkpoint_sha256"]) == 64
+    assert fingerprint["world_size"] == 2 and fingerprint["policy_dir"].startswith("tree:")  # by what it holds
     assert "rank" not in fingerprint and not (target / "run.json").exists()
     again = build_events(_cfg(tiny_dataset, tiny_checkpoint, target, aggregate=True))
     assert again["shards"] == second["shards"]

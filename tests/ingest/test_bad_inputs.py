@@ -3,6 +3,7 @@ happened, and a failed import leaves nothing in the output folder."""
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -220,9 +221,14 @@ def test_skip_bad_skips_one_episode_of_a_multi_episode_log(make_log, run, tmp_pa
 def test_existing_output_and_bad_paths_are_usage_errors(make_log, run, tmp_path, failed_cleanly):
     good = make_log("pick_place/dynamic/good.mcap", js_msgs())
     (tmp_path / "dataset").mkdir()
-    code, out = run(good)
-    assert code == EXIT_USAGE and "already exists" in out
-    (tmp_path / "dataset").rmdir()
+    (tmp_path / "dataset" / "notes.txt").write_text("not a dataset")
+    code, out = run(good)  # a folder that is not a stage output: refused, and kept
+    assert code == EXIT_USAGE and "no run_config.json" in out and "overwrite=true" in out, out
+    assert (tmp_path / "dataset" / "notes.txt").read_text() == "not a dataset"
+    (tmp_path / "dataset" / "notes.txt").unlink()
+    code, out = run(good)  # an empty folder is imported into
+    assert code == 0 and (tmp_path / "dataset" / "_SUCCESS").is_file(), out
+    shutil.rmtree(tmp_path / "dataset")
     code, out = run(tmp_path / "nope.mcap")
     failed_cleanly(code, out, EXIT_BAD_INPUT, "nope.mcap", "no such file")
     code, out = run(good, "on_missing=sometimes")

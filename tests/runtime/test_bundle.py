@@ -148,8 +148,13 @@ def test_load_refuses_other_version_missing_parts_and_modified_files(run_dir, tm
 def test_export_refuses_inconsistent_inputs(run_dir, tmp_path):
     base = dict(run_dir=str(run_dir), policy_dir=str(run_dir / "finetune/final"),
                 decoder_dir=str(run_dir / "decoder"), thresholds=str(run_dir / "thresholds.json"))
-    with pytest.raises(BundleError, match="exists"):
-        export_bundle(ExportConfig(**base, output_dir=str(run_dir / "bundle")))
+    bundle = run_dir / "bundle"
+    before = {p: p.stat().st_mtime_ns for p in bundle.rglob("*") if p.is_file()}
+    assert export_bundle(ExportConfig(**base, output_dir=str(bundle))) == bundle  # the same config: done
+    assert {p: p.stat().st_mtime_ns for p in bundle.rglob("*") if p.is_file()} == before
+    with pytest.raises(BundleError, match="another config.*seed.*overwrite=true") as err:
+        export_bundle(ExportConfig(**base, output_dir=str(bundle), seed=5))
+    assert err.value.exit_code == 2
     with pytest.raises(BundleError, match="horizon"):
         export_bundle(ExportConfig(**base, output_dir=str(tmp_path / "x"),
                                    scheduler=SchedulerConfig(horizon=40)))
