@@ -54,7 +54,7 @@ def run(tmp_path_factory):
     _ok(["train-base", "-o", root / "base", f"dataset_dir={dataset}", *POLICY, "steps=4", "aux.weight=0"])
     _ok(["finetune", "-o", root / "finetune", f"dataset_dir={dataset}", f"init_from={root / 'base'}", *POLICY,
          "steps=3", "lora.r=4", "lora.alpha=8", *OFFLINE])
-    _ok(["build-events", "--dataset", dataset, "--checkpoint", root / "finetune/final", "--output", root / "events",
+    _ok(["build-events", "--dataset", dataset, "--policy", root / "finetune/final", "--output", root / "events",
          "delay_steps=3", "batch_size=16"])
     _ok(["train-decoder", "--events", root / "events", "--output", root / "decoder", "steps=6", "eval_every=3",
          "checkpoint_every=3", "decoder.d_model=16", "decoder.n_layers=1", "batch_size=32", "val_fraction=0.4",

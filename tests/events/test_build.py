@@ -186,7 +186,7 @@ def test_cli_builds_and_reports(tiny_dataset, tiny_checkpoint, tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "events"
-    args = ["build-events", "--dataset", str(tiny_dataset), "--checkpoint", str(tiny_checkpoint), "--output", str(out),
+    args = ["build-events", "--dataset", str(tiny_dataset), "--policy", str(tiny_checkpoint), "--output", str(out),
             "repo_id=local/events_test", f"delay_steps={D}", "episodes=[0]", "batch_size=8"]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
@@ -203,7 +203,7 @@ def test_sigkilled_cli_run_resumes_to_the_uninterrupted_result(reference, tiny_d
     """A real kill: the CLI in a subprocess is SIGKILLed once its first group is committed."""
     out, ref_manifest = reference
     target = tmp_path / "events"
-    sigkill_cli(["build-events", "--dataset", str(tiny_dataset), "--checkpoint", str(tiny_checkpoint), "--output",
+    sigkill_cli(["build-events", "--dataset", str(tiny_dataset), "--policy", str(tiny_checkpoint), "--output",
                  str(target), "repo_id=local/events_test", f"delay_steps={D}", "batch_size=4", "episodes_per_group=1",
                  "seed=5"], ready=lambda: (target / "ranks" / "00000" / "00000.json").exists())
     assert not (target / "_SUCCESS").exists()
