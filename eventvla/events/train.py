@@ -356,8 +356,8 @@ def _prepare_output(out: Path, cfg: TrainDecoderConfig) -> str:
     fp = stage.fingerprint(cfg, resumable=RESUMABLE_FIELDS, inputs=("events_dir",))
     state = stage.answer(out, fp, overwrite=cfg.overwrite, error=DecoderError,
                          legacy=stage.legacy_record(to_dict(cfg), RESUMABLE_FIELDS))
-    if state == "done" and json.loads((out / "metrics.json").read_text()).get("step") != cfg.steps:
-        done_at = json.loads((out / "metrics.json").read_text()).get("step")
+    done_at = json.loads((out / "metrics.json").read_text()).get("step") if state == "done" else None
+    if state == "done" and done_at != cfg.steps:
         raise DecoderError(f"{out}: finished at step {done_at}, this run asks for steps={cfg.steps}; pass "
                            "overwrite=true to train again there", exit_code=EXIT_USAGE)
     if state == "new":

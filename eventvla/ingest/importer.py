@@ -82,8 +82,7 @@ def import_logs(cfg: ImportConfig) -> ImportReport:
     fp = _fingerprint(cfg, logs)
     if world == 1:
         _remove_stale_tmp(out)
-    if stage.answer(out, fp, overwrite=cfg.overwrite, error=OutputExistsError, atomic=True,
-                    finished=is_done(out)) == "done":
+    if stage.answer(out, fp, overwrite=cfg.overwrite, error=OutputExistsError, atomic=True) == "done":
         return ImportReport.from_dict(json.loads((out / SUMMARY_FILE).read_text()))
     if world > 1:
         return _import_rank(cfg, logs, rank, world, fp)
@@ -262,8 +261,7 @@ def aggregate_ranks(cfg: ImportConfig) -> ImportReport:
             raise InputError(f"{rank_dir(out, r) / RANK_FILE}: rank {r} imported with other "
                              f"{_differences(markers[0]['fingerprint'], markers[r]['fingerprint'])} than rank 0")
     fp = {k: v for k, v in markers[0]["fingerprint"].items() if k != "world_size"}
-    if stage.answer(out, fp, overwrite=cfg.overwrite, error=OutputExistsError, atomic=True,
-                    finished=is_done(out)) == "done":
+    if stage.answer(out, fp, overwrite=cfg.overwrite, error=OutputExistsError, atomic=True) == "done":
         return ImportReport.from_dict(json.loads((out / SUMMARY_FILE).read_text()))
     parts = [Part.from_dict(rank_dir(out, r), markers[r]["part"]) for r in range(world)]
     n_logs = len(markers[0]["fingerprint"]["logs"])
